@@ -1,0 +1,246 @@
+"""The folding environment: one task instance, stepped one pick-and-place at a time (dm_env TimeStep style).
+
+    env = tasks.load("corner", instance=3, split="seen", mode="picker")
+    timestep = env.reset()
+    while not timestep.last():
+        action = env.oracle_action() if env.actor() == "oracle" else my_policy(timestep.observation)
+        timestep = env.step(action)
+
+Every instance is drawn from its own seed stream (evaluation and training streams are disjoint, so no
+evaluated cloth was ever demonstrated): same spec, same cloth states, bit for bit.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import dm_env
+import numpy as np
+
+from tasks import instructions as instruction_sets
+from tasks.camera import CameraInfo, cloth_mask, visible_point_cloud
+from tasks.cloth import ClothMesh, make_cloth
+from tasks.families import FAMILY_IDS, SPLITS, Move, SubTask, check_split, get_family, policy_acts
+from tasks.metrics import mean_particle_error
+from tasks.primitive import InvalidActionError, PickPlace, PrimitiveConfig, PrimitiveReport, UnstableSimulationError, execute
+from tasks.scene import MODES, Scene, SceneConfig
+
+STREAMS = {"eval": 0, "train": 1}
+SETTLE_AT_RESET_STEPS = 60     # let the cloth come to rest on the table before the first observation
+TRAIN_SHIFT_M = 0.02
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """Everything that determines an episode's initial state and instructions."""
+    family: str
+    instance: int
+    split: str = "seen"
+    mode: str = "arm"
+    seed: int = 0
+    stream: str = "eval"
+
+    def __post_init__(self) -> None:
+        get_family(self.family)
+        if self.split != "custom":
+            check_split(self.split)
+        if self.mode not in MODES:
+            raise ValueError(f"unknown mode {self.mode!r}; accepted: {', '.join(MODES)}")
+        if self.stream not in STREAMS:
+            raise ValueError(f"unknown stream {self.stream!r}; accepted: {', '.join(STREAMS)}")
+        if int(self.instance) < 0 or int(self.seed) < 0:
+            raise ValueError(f"instance and seed must be >= 0, got {self.instance} and {self.seed}")
+
+    def rng(self, purpose: int, *extra: int) -> np.random.Generator:
+        """An independent generator per (seed, stream, family, instance, purpose)."""
+        key = (STREAMS[self.stream], FAMILY_IDS.index(self.family), int(self.instance), purpose, *extra)
+        return np.random.Generator(np.random.PCG64(np.random.SeedSequence(int(self.seed), spawn_key=key)))
+
+
+@dataclass(frozen=True)
+class PlannedStep:
+    subtask: SubTask
+    move_index: int
+    actor: str           # "policy" | "oracle"
+    instruction: str
+
+    @property
+    def move(self) -> Move:
+        return self.subtask.moves[self.move_index]
+
+
+@dataclass
+class Observation:
+    depth: np.ndarray            # (H, W) float32, metres along the optical axis
+    mask: np.ndarray             # (H, W) bool, cloth pixels
+    points: np.ndarray           # (M, 3) visible cloth points in world metres, back-projected from depth
+    camera: CameraInfo
+    instruction: str
+    family: str
+    subtask: str
+    step: int                    # index of the move about to be executed
+
+
+@dataclass
+class StepRecord:
+    step: int
+    subtask: str
+    actor: str
+    instruction: str
+    action: PickPlace
+    report: PrimitiveReport
+
+
+def draw_cloth(spec: TaskSpec) -> tuple[ClothMesh, float, tuple[float, float]]:
+    """The instance's cloth, posed: proportions, rotation (deg) and, for training only, a shift."""
+    family = get_family(spec.family)
+    rng = spec.rng(0)
+    cloth = make_cloth(family.cloth_kind, rng)
+    angle = float(rng.uniform(*family.rotation_deg))
+    shift = tuple(rng.uniform(-TRAIN_SHIFT_M, TRAIN_SHIFT_M, 2)) if spec.stream == "train" else (0.0, 0.0)
+    return cloth.transformed(np.radians(angle), shift), angle, shift
+
+
+def plan_episode(spec: TaskSpec, custom: tuple[instruction_sets.Instruction, ...] | None = None) -> list[PlannedStep]:
+    """Who executes which move, with which instruction (REFERENCE section 2)."""
+    family = get_family(spec.family)
+    split_for_sequence = "seen" if spec.split == "custom" else spec.split
+    subtasks = family.draw_sequence(split_for_sequence, spec.rng(1))
+    rng = spec.rng(2, 0 if spec.split == "custom" else 1 + SPLITS.index(spec.split))
+    plan = []
+    for subtask in subtasks:
+        if custom is not None:
+            options = tuple(i for i in custom if i.family == spec.family and i.subtask == subtask.id)
+        elif policy_acts(subtask.role, spec.split):
+            options = instruction_sets.instructions_for(spec.family, subtask.id, spec.split)
+        else:
+            options = ()
+        if options:
+            actor, text = "policy", options[int(rng.integers(len(options)))].text
+        else:
+            actor, text = "oracle", instruction_sets.canonical_instruction(spec.family, subtask.id)
+        plan.extend(PlannedStep(subtask, k, actor, text) for k in range(len(subtask.moves)))
+    return plan
+
+
+class FoldingEnv(dm_env.Environment):
+    """One task instance. `reset` builds the scene; `step` executes one pick-and-place."""
+
+    def __init__(self, spec: TaskSpec, scene_config: SceneConfig = SceneConfig(),
+                 primitive_config: PrimitiveConfig = PrimitiveConfig(),
+                 custom_instructions: tuple[instruction_sets.Instruction, ...] | None = None,
+                 reference_states: list[np.ndarray] | None = None):
+        self.spec = spec
+        self.family = get_family(spec.family)
+        self.scene_config = scene_config
+        self.primitive_config = primitive_config
+        self.plan = plan_episode(spec, custom_instructions)
+        self.cloth, self.rotation_deg, self.shift_m = draw_cloth(spec)
+        self._edges = self.cloth.edges()
+        self._rest_lengths = self.cloth.rest_lengths()
+        self.reference_states = reference_states
+        self.scene: Scene | None = None
+        self.history: list[StepRecord] = []
+        self.failure: str | None = None
+        self._step = 0
+
+    # -- dm_env API ----------------------------------------------------------------------------------
+    def reset(self) -> dm_env.TimeStep:
+        import mujoco
+        self.close()
+        self.scene = Scene(self.cloth.vertices, self.cloth.triangles, self.spec.mode, self.scene_config)
+        for _ in range(SETTLE_AT_RESET_STEPS):
+            mujoco.mj_step(self.scene.model, self.scene.data)
+        self.history, self.failure, self._step = [], None, 0
+        return dm_env.restart(self.observation())
+
+    def step(self, action: PickPlace) -> dm_env.TimeStep:
+        """Executes one move. Raises InvalidActionError (state unchanged) for an impossible action; an
+        unstable simulation ends the episode with `failure` set instead of raising."""
+        if self.scene is None:
+            raise RuntimeError("call reset() before step()")
+        if self._step >= len(self.plan) or self.failure is not None:
+            raise RuntimeError("the episode is over; call reset() to start again")
+        planned = self.plan[self._step]
+        lift = self.family.lift_m
+        try:
+            report = execute(self.scene, action, lift, self._rest_lengths, self._edges, self.primitive_config)
+        except UnstableSimulationError as error:
+            self.failure = str(error)
+            return dm_env.termination(0.0, self.observation())
+        self.history.append(StepRecord(self._step, planned.subtask.id, planned.actor, planned.instruction,
+                                       action.validated(), report))
+        self._step += 1
+        reward = self._reward()
+        if self._step == len(self.plan):
+            return dm_env.termination(reward, self.observation())
+        return dm_env.transition(reward, self.observation())
+
+    def observation_spec(self):
+        size = self.scene_config.image_size
+        return {"depth": dm_env.specs.Array((size, size), np.float32, "depth"),
+                "mask": dm_env.specs.Array((size, size), bool, "mask")}
+
+    def action_spec(self):
+        return dm_env.specs.BoundedArray((2, 3), np.float64, -0.36, 0.36, "pick_place")
+
+    def close(self) -> None:
+        if self.scene is not None:
+            self.scene.close()
+
+    # -- episode state -------------------------------------------------------------------------------
+    @property
+    def step_index(self) -> int:
+        return self._step
+
+    def actor(self) -> str:
+        """Who executes the next move: "policy" or "oracle"."""
+        return self.plan[self._step].actor
+
+    def current(self) -> PlannedStep:
+        return self.plan[min(self._step, len(self.plan) - 1)]
+
+    def cloth_positions(self) -> np.ndarray:
+        """Ground-truth vertex positions (N, 3); for the oracle and the metrics, not for policies."""
+        return self.scene.cloth_positions()
+
+    def keypoint_positions(self) -> dict[str, np.ndarray]:
+        positions = self.cloth_positions()
+        return {name: positions[index] for name, index in self.cloth.keypoints.items()}
+
+    def oracle_action(self) -> PickPlace:
+        """The scripted expert's action for the next move, from the true keypoint positions."""
+        move = self.plan[self._step].move
+        keypoints = self.keypoint_positions()
+        pick, target = keypoints[move.pick], keypoints[move.target]
+        place = pick + move.gamma * (target - pick)
+        place[2] = target[2]
+        return PickPlace(pick, place)
+
+    def observation(self) -> Observation:
+        scene = self.scene
+        depth = scene.render_depth()
+        mask = cloth_mask(depth, scene.table_depth)
+        planned = self.current()
+        return Observation(depth, mask, visible_point_cloud(scene.camera_info, depth, mask), scene.camera_info,
+                           planned.instruction, self.spec.family, planned.subtask.id, self._step)
+
+    def _reward(self) -> float:
+        """Negative mean particle error against the reference after the same number of moves, if known."""
+        if self.reference_states is None:
+            return 0.0
+        return -mean_particle_error(self.cloth_positions(), self.reference_states[self._step - 1])
+
+
+def oracle_rollout(spec: TaskSpec, **env_kwargs) -> tuple[list[np.ndarray], str | None]:
+    """The oracle's own rollout from the instance's initial state: cloth states after every move."""
+    env = FoldingEnv(replace(spec, split="seen") if spec.split == "custom" else spec, **env_kwargs)
+    timestep = env.reset()
+    states = []
+    try:
+        while not timestep.last():
+            timestep = env.step(env.oracle_action())
+            if env.failure is None:
+                states.append(env.cloth_positions())
+    finally:
+        env.close()
+    return states, env.failure

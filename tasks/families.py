@@ -1,0 +1,159 @@
+"""The five folding families: which cloth, which sub-tasks, which keypoints move where.
+
+A task instance is a *sequence of sub-tasks*; each sub-task has one instruction and one or more
+pick-and-place *moves*. The oracle executes a move by picking the `pick` keypoint and placing it at
+``pick + gamma * (target - pick)`` (REFERENCE section 1). A single arm performs the paper's
+two-picker moves as two sequential single-arm moves of the same sub-task.
+
+Roles decide who acts in an episode (REFERENCE section 2): in the `seen` and `unseen-instructions`
+splits the policy executes the ``seen`` sub-tasks, in `unseen-tasks` only the ``unseen`` ones; the
+oracle executes everything else, including the ``oracle`` sub-tasks of the garments.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+SPLITS = ("seen", "unseen-instructions", "unseen-tasks")
+FAMILY_IDS = ("corner", "triangle", "half", "tshirt", "trousers")
+CORNERS = ("top_left", "top_right", "bottom_left", "bottom_right")
+OPPOSITE_CORNER = {"top_left": "bottom_right", "bottom_right": "top_left",
+                   "top_right": "bottom_left", "bottom_left": "top_right"}
+
+
+@dataclass(frozen=True)
+class Move:
+    """One pick-and-place of the oracle: keypoint `pick` goes a fraction `gamma` of the way to `target`."""
+    pick: str
+    target: str
+    gamma: float
+
+
+@dataclass(frozen=True)
+class SubTask:
+    id: str
+    role: str  # "seen" | "unseen" | "oracle"
+    moves: tuple[Move, ...]
+
+
+@dataclass(frozen=True)
+class Family:
+    id: str
+    cloth_kind: str
+    lift_m: float
+    rotation_deg: tuple[float, float]
+    subtasks: dict[str, SubTask]
+    sequence: Callable[[str, np.random.Generator], tuple[str, ...]]
+    """Draws the ordered sub-task ids of one instance for a split (the order may be random)."""
+
+    def draw_sequence(self, split: str, rng: np.random.Generator) -> tuple[SubTask, ...]:
+        check_split(split)
+        return tuple(self.subtasks[s] for s in self.sequence(split, rng))
+
+
+def check_split(split: str) -> None:
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; accepted: {', '.join(SPLITS)}")
+
+
+def policy_acts(role: str, split: str) -> bool:
+    """Whether the policy (rather than the oracle) executes a sub-task of this role in this split."""
+    if split == "unseen-tasks":
+        return role == "unseen"
+    return role == "seen"
+
+
+def _corner_family() -> Family:
+    subtasks = {c: SubTask(c, "unseen" if c == "bottom_right" else "seen", (Move(c, "centre", 0.9),))
+                for c in CORNERS}
+
+    def sequence(split: str, rng: np.random.Generator) -> tuple[str, ...]:
+        return tuple(CORNERS[i] for i in rng.permutation(len(CORNERS)))
+
+    return Family("corner", "square", 0.10, (0.0, 40.0), subtasks, sequence)
+
+
+def _triangle_family() -> Family:
+    unseen = {("top_right", "bottom_right"), ("bottom_right", "top_right")}
+    subtasks = {}
+    for first in CORNERS:
+        for second in CORNERS:
+            if second in (first, OPPOSITE_CORNER[first]):
+                continue
+            moves = (Move(first, OPPOSITE_CORNER[first], 1.0), Move(second, OPPOSITE_CORNER[second], 1.0))
+            sid = f"{first}__{second}"
+            subtasks[sid] = SubTask(sid, "unseen" if (first, second) in unseen else "seen", moves)
+
+    def sequence(split: str, rng: np.random.Generator) -> tuple[str, ...]:
+        role = "unseen" if split == "unseen-tasks" else "seen"
+        choices = sorted(s.id for s in subtasks.values() if s.role == role)
+        return (choices[int(rng.integers(len(choices)))],)
+
+    return Family("triangle", "square", 0.10, (0.0, 40.0), subtasks, sequence)
+
+
+# Half fold: the direction names where the moving half travels ("left": the right half onto the left).
+_HALF_MOVES = {
+    "left": (("top_right", "top_left"), ("bottom_right", "bottom_left"), ("right", "left")),
+    "right": (("top_left", "top_right"), ("bottom_left", "bottom_right"), ("left", "right")),
+    "up": (("bottom_left", "top_left"), ("bottom_right", "top_right"), ("bottom", "top")),
+    "down": (("top_left", "bottom_left"), ("top_right", "bottom_right"), ("top", "bottom")),
+}
+
+
+def _half_family() -> Family:
+    subtasks = {}
+    for direction, pairs in _HALF_MOVES.items():
+        moves = tuple(Move(p, t, g) for (p, t), g in zip(pairs, (0.9, 0.9, 1.0)))
+        subtasks[direction] = SubTask(direction, "unseen" if direction == "down" else "seen", moves)
+
+    def sequence(split: str, rng: np.random.Generator) -> tuple[str, ...]:
+        if split == "unseen-tasks":
+            return ("down",)
+        return (("left", "right", "up")[int(rng.integers(3))],)
+
+    return Family("half", "rectangle", 0.125, (-80.0, 80.0), subtasks, sequence)
+
+
+def _tshirt_family() -> Family:
+    subtasks = {
+        "left_sleeve": SubTask("left_sleeve", "unseen", (Move("left_sleeve_tip", "left_sleeve_target", 1.0),)),
+        "right_sleeve": SubTask("right_sleeve", "seen", (Move("right_sleeve_tip", "right_sleeve_target", 1.0),)),
+        "hem_to_shoulders": SubTask("hem_to_shoulders", "oracle", (
+            Move("bottom_left", "left_shoulder", 1.1), Move("bottom_right", "right_shoulder", 1.1))),
+    }
+    return Family("tshirt", "tshirt", 0.125, (-40.0, 40.0), subtasks,
+                  lambda split, rng: ("left_sleeve", "right_sleeve", "hem_to_shoulders"))
+
+
+def _trousers_family() -> Family:
+    # After a leg fold the moved leg lies on top, so the waist-to-hem fold picks that leg's keypoints:
+    # a gripper coming from above grasps the top layer.
+    subtasks = {
+        "left_fold": SubTask("left_fold", "seen", (
+            Move("waist_left", "waist_right", 1.0), Move("left_hem_outer", "right_hem_outer", 1.0))),
+        "right_fold": SubTask("right_fold", "unseen", (
+            Move("waist_right", "waist_left", 1.0), Move("right_hem_outer", "left_hem_outer", 1.0))),
+        "waist_to_hem__left": SubTask("waist_to_hem", "oracle", (
+            Move("waist_left", "left_hem_outer", 1.0), Move("waist_centre", "left_hem_inner", 1.0))),
+        "waist_to_hem__right": SubTask("waist_to_hem", "oracle", (
+            Move("waist_right", "right_hem_outer", 1.0), Move("waist_centre", "right_hem_inner", 1.0))),
+    }
+
+    def sequence(split: str, rng: np.random.Generator) -> tuple[str, ...]:
+        side = "right" if split == "unseen-tasks" else "left"
+        return (f"{side}_fold", f"waist_to_hem__{side}")
+
+    return Family("trousers", "trousers", 0.15, (-40.0, 40.0), subtasks, sequence)
+
+
+FAMILIES: dict[str, Family] = {f.id: f for f in (
+    _corner_family(), _triangle_family(), _half_family(), _tshirt_family(), _trousers_family())}
+
+
+def get_family(family: str) -> Family:
+    if family not in FAMILIES:
+        raise ValueError(f"unknown family {family!r}; accepted: {', '.join(FAMILY_IDS)}")
+    return FAMILIES[family]

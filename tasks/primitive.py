@@ -1,0 +1,169 @@
+"""The pick-and-place primitive: approach, grasp, lift, carry, lower, release, settle.
+
+Grasping works as in SoftGym: a `connect` equality ties the gripper to the cloth vertex nearest the pick
+point, if one lies within `grasp_threshold_m`. The robot's geoms never collide with the cloth, so
+free-space motions (approach before the grasp, retreat after the release) cannot move the cloth and are
+solved kinematically; everything the cloth feels is simulated step by step.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from tasks.metrics import edge_strain
+from tasks.scene import MAX_ACTION_HEIGHT_M, WORKSPACE_HALF_M, Scene
+
+
+class InvalidActionError(ValueError):
+    """The action cannot be executed (not finite, outside the workspace, out of the arm's reach)."""
+
+
+class UnstableSimulationError(RuntimeError):
+    """MuJoCo raised a warning (e.g. bad QACC) during the primitive: the state is not trustworthy."""
+
+
+@dataclass(frozen=True)
+class PickPlace:
+    """One action: grasp the cloth at `pick`, put that point down at `place` (world metres)."""
+    pick: np.ndarray
+    place: np.ndarray
+    lift_m: float | None = None   # apex height of the carry above the start; None = the family's default
+
+    def validated(self) -> "PickPlace":
+        pick = np.asarray(self.pick, dtype=np.float64).reshape(-1)
+        place = np.asarray(self.place, dtype=np.float64).reshape(-1)
+        for name, point in (("pick", pick), ("place", place)):
+            if point.shape != (3,) or not np.all(np.isfinite(point)):
+                raise InvalidActionError(f"{name} point must be 3 finite numbers (x, y, z in metres), got {point!r}")
+            if np.any(np.abs(point[:2]) > WORKSPACE_HALF_M) or not 0.0 <= point[2] <= MAX_ACTION_HEIGHT_M:
+                raise InvalidActionError(
+                    f"{name} point {np.round(point, 4).tolist()} is outside the workspace: accepted "
+                    f"|x|, |y| <= {WORKSPACE_HALF_M} m and 0 <= z <= {MAX_ACTION_HEIGHT_M} m")
+        lift = self.lift_m
+        if lift is not None and not (np.isfinite(lift) and 0.0 < lift <= MAX_ACTION_HEIGHT_M):
+            raise InvalidActionError(f"lift must be in (0, {MAX_ACTION_HEIGHT_M}] m, got {lift!r}")
+        return PickPlace(pick, place, None if lift is None else float(lift))
+
+
+@dataclass(frozen=True)
+class PrimitiveConfig:
+    grasp_threshold_m: float = 0.02
+    carry_speed_m_s: float = 0.5        # mean speed along the arc; sets the carry duration
+    min_carry_s: float = 0.35
+    place_clearance_m: float = 0.006    # lower the grasped vertex onto, not into, the layer beneath
+    hold_steps: int = 10                # let the cloth follow before opening
+    settle_speed_m_s: float = 0.03      # at rest once every vertex is slower than this ...
+    settle_quiet_steps: int = 5         # ... for this many consecutive steps
+    max_settle_steps: int = 400
+
+
+@dataclass
+class PrimitiveReport:
+    grasped_vertex: int | None
+    sim_steps: int
+    settle_steps: int
+    wall_s: float
+    max_edge_strain: float               # max over carry steps of |length / rest length - 1|
+
+
+def _min_jerk(s: np.ndarray) -> np.ndarray:
+    return 10 * s**3 - 15 * s**4 + 6 * s**5
+
+
+def carry_path(start: np.ndarray, end: np.ndarray, lift_m: float, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and velocities (steps, 3) of a smooth arc; the velocity is per unit of step index."""
+    s = _min_jerk(np.linspace(0.0, 1.0, steps + 1)[1:])
+    path = start + (end - start) * s[:, None]
+    path[:, 2] += lift_m * np.sin(np.pi * s)
+    velocity = np.gradient(path, axis=0)
+    return path, velocity
+
+
+def execute(scene: Scene, action: PickPlace, default_lift_m: float, rest_lengths: np.ndarray,
+            edges: np.ndarray, config: PrimitiveConfig = PrimitiveConfig()) -> PrimitiveReport:
+    """Runs one pick-and-place on the scene; raises UnstableSimulationError on a simulator warning."""
+    import mujoco
+
+    started = time.perf_counter()
+    action = action.validated()
+    model, data = scene.model, scene.data
+    if scene.arm is not None:
+        try:
+            scene.arm.reach(action.pick)
+            scene.arm.reach(action.place + [0.0, 0.0, config.place_clearance_m])
+        except ValueError as error:
+            raise InvalidActionError(str(error)) from error
+    warnings_before = [w.number for w in data.warning]
+
+    positions = scene.cloth_positions()
+    distances = np.linalg.norm(positions - action.pick, axis=1)
+    vertex = int(np.argmin(distances))
+    if distances[vertex] > config.grasp_threshold_m:
+        # Nothing within reach of the fingers: the gripper closes on air and the cloth stays as it is.
+        return PrimitiveReport(None, 0, 0, time.perf_counter() - started, 0.0)
+
+    start = positions[vertex]
+    end = action.place.copy()
+    end[2] = max(end[2], 0.0) + config.place_clearance_m
+    lift = default_lift_m if action.lift_m is None else action.lift_m
+    arc_length = np.linalg.norm(end - start) + 2 * lift
+    steps = int(np.ceil(max(config.min_carry_s, arc_length / config.carry_speed_m_s) / model.opt.timestep))
+    path, velocity = carry_path(start, end, lift, steps)
+    velocity /= model.opt.timestep
+
+    _move_gripper(scene, start, np.zeros(3), teleport=True)
+    model.eq_obj2id[scene.grasp_eq_id] = scene.vertex_body_ids[vertex]
+    model.eq_data[scene.grasp_eq_id, :6] = 0.0   # anchor at the gripper origin, not the compile-time one
+    data.eq_active[scene.grasp_eq_id] = 1
+
+    sim_steps = 0
+    max_strain = 0.0
+    for target, target_velocity in zip(path, velocity):
+        _move_gripper(scene, target, target_velocity)
+        mujoco.mj_step(model, data)
+        sim_steps += 1
+        strain = edge_strain(data.xpos[scene.vertex_body_ids], edges, rest_lengths)
+        max_strain = max(max_strain, float(strain.max()))
+        _check_stable(data, warnings_before)
+    for _ in range(config.hold_steps):
+        _move_gripper(scene, end, np.zeros(3))
+        mujoco.mj_step(model, data)
+        sim_steps += 1
+    _check_stable(data, warnings_before)
+    data.eq_active[scene.grasp_eq_id] = 0
+
+    settle_steps, quiet = 0, 0
+    dof = model.body_dofadr[scene.vertex_body_ids][:, None] + np.arange(3)
+    while settle_steps < config.max_settle_steps and quiet < config.settle_quiet_steps:
+        if scene.arm is not None:
+            scene.arm.control(data, end, np.zeros(3))
+        mujoco.mj_step(model, data)
+        settle_steps += 1
+        speed = np.linalg.norm(data.qvel[dof], axis=1).max()
+        quiet = quiet + 1 if speed < config.settle_speed_m_s else 0
+    _check_stable(data, warnings_before)
+    if scene.arm is not None:
+        scene.arm.home(data)
+        mujoco.mj_forward(model, data)
+    return PrimitiveReport(vertex, sim_steps + settle_steps, settle_steps, time.perf_counter() - started, max_strain)
+
+
+def _move_gripper(scene: Scene, target: np.ndarray, velocity: np.ndarray, teleport: bool = False) -> None:
+    if scene.arm is None:
+        scene.data.mocap_pos[scene.mocap_id] = target
+    elif teleport:
+        import mujoco
+        scene.arm.move_to(scene.data, target)
+        mujoco.mj_forward(scene.model, scene.data)
+    else:
+        scene.arm.control(scene.data, target, velocity)
+
+
+def _check_stable(data, warnings_before: list[int]) -> None:
+    import mujoco
+    for index, (before, warning) in enumerate(zip(warnings_before, data.warning)):
+        if warning.number > before:
+            name = mujoco.mjtWarning(index).name
+            raise UnstableSimulationError(f"unstable simulation: MuJoCo warning {name} at t={data.time:.3f} s")

@@ -1,0 +1,165 @@
+"""MuJoCo scenes: a table plane, a flex cloth, a top-down depth camera and a gripper (arm or picker).
+
+Composed with dm_control's `mjcf` and compiled once per episode. Cloth settings are the ones measured to
+work on MuJoCo 4 (REFERENCE section 6): discrete integrator, CG solver, 5 ms steps, a light cloth with
+self-collision, a plane (not a box) for the table.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tasks.camera import CameraInfo
+
+MODES = ("arm", "picker")
+ROBOT_GEOM_GROUP = 3        # hidden in observations: the policy sees cloth and table only
+WORKSPACE_HALF_M = 0.36     # actions must stay within |x|, |y| <= this (the camera's view of the table)
+MAX_ACTION_HEIGHT_M = 0.30
+
+
+@dataclass(frozen=True)
+class ClothMaterial:
+    """Shell material of the cloth; areal density makes garments as light per square metre as the towel."""
+    areal_density_kg_m2: float = 0.06 / 0.30**2
+    radius_m: float = 0.003
+    young_pa: float = 5e4
+    poisson: float = 0.2
+    thickness_m: float = 1e-3
+    damping: float = 1e-3
+    friction: float = 0.8
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    image_size: int = 224
+    camera_height_m: float = 0.80
+    camera_fovy_deg: float = 48.0
+    timestep_s: float = 0.005
+    solver_iterations: int = 50
+    material: ClothMaterial = field(default_factory=ClothMaterial)
+
+    def camera(self) -> CameraInfo:
+        return CameraInfo(self.image_size, self.image_size, self.camera_fovy_deg, (0.0, 0.0, self.camera_height_m))
+
+
+def triangle_areas(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    a, b, c = (vertices[triangles[:, k]] for k in range(3))
+    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+
+
+class Scene:
+    """A compiled scene with handles to what the primitive and the observations need."""
+
+    def __init__(self, vertices: np.ndarray, triangles: np.ndarray, mode: str, config: SceneConfig = SceneConfig()):
+        if mode not in MODES:
+            raise ValueError(f"unknown mode {mode!r}; accepted: {', '.join(MODES)}")
+        import mujoco
+        from dm_control import mjcf
+
+        self.mode = mode
+        self.config = config
+        self.camera_info = config.camera()
+        root = mjcf.RootElement(model="langfold")
+        root.compiler.angle = "radian"
+        root.option.set_attributes(timestep=config.timestep_s, integrator="discrete", solver="CG",
+                                   iterations=config.solver_iterations)
+        size = max(640, config.image_size)
+        getattr(root.visual, "global").set_attributes(offwidth=size, offheight=size)
+        root.visual.quality.shadowsize = 0
+        root.asset.add("texture", name="grid", type="2d", builtin="checker", width=64, height=64,
+                       rgb1=[0.55, 0.5, 0.45], rgb2=[0.5, 0.45, 0.4])
+        root.asset.add("material", name="table", texture="grid", texrepeat=[8, 8])
+        root.worldbody.add("light", pos=[0.3, -0.3, 1.5], dir=[-0.2, 0.2, -1], castshadow=False)
+        root.worldbody.add("geom", name="table", type="plane", size=[0.6, 0.6, 0.01], material="table")
+        root.worldbody.add("camera", name="top", pos=list(self.camera_info.position),
+                           xyaxes=[1, 0, 0, 0, 1, 0], fovy=config.camera_fovy_deg)
+        root.worldbody.add("camera", name="side", pos=[0.0, -0.95, 0.75], xyaxes=[1, 0, 0, 0, 0.6, 0.8], fovy=50)
+
+        material = config.material
+        mass = material.areal_density_kg_m2 * float(triangle_areas(vertices, triangles).sum())
+        points = np.asarray(vertices, dtype=np.float64).copy()
+        points[:, 2] += material.radius_m  # rest on the table, not in it
+        cloth = root.worldbody.add("flexcomp", name="cloth", type="direct", dim=2,
+                                   point=points.ravel().tolist(), element=np.asarray(triangles).ravel().tolist(),
+                                   radius=material.radius_m, mass=mass, rgba=[0.2, 0.45, 0.8, 1.0])
+        cloth.elasticity.set_attributes(young=material.young_pa, poisson=material.poisson,
+                                        thickness=material.thickness_m, elastic2d="both", damping=material.damping)
+        cloth.contact.set_attributes(condim=3, friction=[material.friction], selfcollide="auto")
+
+        self.arm = None
+        if mode == "picker":
+            picker = root.worldbody.add("body", name="picker", mocap=True, pos=[0, 0, 0.4])
+            picker.add("geom", type="sphere", size=[0.012], contype=0, conaffinity=0,
+                       group=ROBOT_GEOM_GROUP, rgba=[0.9, 0.3, 0.2, 1])
+            gripper_name = "picker"
+        else:
+            from tasks.arm import KinovaArm
+            self.arm = KinovaArm()
+            self.arm.attach(root)
+            for geom in root.find_all("geom"):
+                if geom.name != "table" and geom.parent is not root.worldbody:
+                    geom.group = ROBOT_GEOM_GROUP
+            gripper_name = KinovaArm.GRIP_BODY
+        # A stiff connect (time constant = 2 steps): the default one lets the grasped vertex lag ~1 cm.
+        root.equality.add("connect", name="grasp", body1=gripper_name, body2="cloth_0", anchor=[0, 0, 0],
+                          active=False, solref=[2 * config.timestep_s, 1.0])
+
+        self.mjcf_root = root
+        self.model = mujoco.MjModel.from_xml_string(root.to_xml_string(), assets=root.get_assets())
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self.flex_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_FLEX, "cloth")
+        start, count = m.flex_vertadr[self.flex_id], m.flex_vertnum[self.flex_id]
+        self.vertex_body_ids = m.flex_vertbodyid[start:start + count].copy()
+        self.grasp_eq_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, "grasp")
+        self.gripper_body_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, gripper_name)
+        self.mocap_id = int(m.body_mocapid[self.gripper_body_id]) if mode == "picker" else -1
+        self.table_depth = config.camera_height_m
+        self._renderer = None
+        self._render_size = None
+        if self.arm is not None:
+            self.arm.bind(m, self.data)
+            self.arm.home(self.data)
+        mujoco.mj_forward(m, self.data)
+
+    # -- state ---------------------------------------------------------------------------------------
+    def cloth_positions(self) -> np.ndarray:
+        """Ground-truth vertex positions (N, 3), metres; for the oracle and the metrics only."""
+        return self.data.xpos[self.vertex_body_ids].copy()
+
+    def cloth_velocities(self) -> np.ndarray:
+        return self.data.cvel[self.vertex_body_ids, 3:].copy()
+
+    # -- rendering -----------------------------------------------------------------------------------
+    def _renderer_for(self, width: int, height: int):
+        import mujoco
+        if self._renderer is None or self._render_size != (width, height):
+            self.close()
+            self._renderer = mujoco.Renderer(self.model, height, width)
+            self._render_size = (width, height)
+        return self._renderer
+
+    def render_depth(self) -> np.ndarray:
+        """Top-down depth image (H, W) float32, metres along the optical axis; the robot is not drawn."""
+        import mujoco
+        size = self.config.image_size
+        renderer = self._renderer_for(size, size)
+        option = mujoco.MjvOption()
+        option.geomgroup[ROBOT_GEOM_GROUP] = 0
+        renderer.enable_depth_rendering()
+        renderer.update_scene(self.data, camera="top", scene_option=option)
+        depth = renderer.render().astype(np.float32)
+        renderer.disable_depth_rendering()
+        return depth
+
+    def render_rgb(self, camera: str = "side", size: int = 320) -> np.ndarray:
+        """An RGB picture for people (robot drawn), uint8 (H, W, 3)."""
+        renderer = self._renderer_for(size, size)
+        renderer.update_scene(self.data, camera=camera)
+        return renderer.render().copy()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
