@@ -1,0 +1,266 @@
+"""Procedural cloth meshes: square towel, rectangle, T-shirt and trousers.
+
+Every kind is cut from one regular grid. A grid cell is kept when it lies inside the garment
+outline, and each kept cell becomes two triangles whose diagonal alternates in a checkerboard
+((row + col) % 2), because a mesh whose diagonals all run one way creases in a jagged line when
+folded across them. Unused grid nodes are dropped. Vertices are ordered row by row (y ascending,
+then x ascending), lie at z = 0 and are centred so that their mean xy is the origin. +y is the
+top of the cloth (towel top edge, T-shirt collar, trousers waist) and +x its right seen from above.
+
+Sizes and proportion ranges drawn by `make_cloth` (metres; outlines snap to whole grid cells):
+
+- square: side U(0.28, 0.32); always 15 x 15 vertices (spacing side / 14).
+- rectangle: long side U(0.30, 0.32) along x with 15 vertices, side ratio U(0.7, 0.9) kept exactly;
+  an even number of cells near 14 * ratio along y, so the y spacing differs from `spacing` (the x one) by < 8 %.
+- tshirt: body width U(0.26, 0.30), body length U(0.28, 0.35), each sleeve U(0.07, 0.10) long
+  (overall width 0.40-0.50, 0.38-0.52 once snapped) and U(0.08, 0.12) high, straight out and
+  flush with the shoulder line; neck notch U(0.08, 0.11) wide, one cell deep. Left-right symmetric.
+- trousers: waist width U(0.28, 0.34), length U(0.40, 0.50), rise (waist to crotch) U(0.09, 0.12);
+  two straight legs separated by a two-cell gap. Left-right symmetric.
+
+Garment spacing is chosen per instance so that the mesh holds about `_GARMENT_VERTICES` vertices
+whatever its drawn size (T-shirt spacing 0.018-0.023 m, trousers 0.020-0.025 m): the
+simulator's cost grows with vertex count, and garments must simulate within twice the towel's time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+CLOTH_KINDS = ("square", "rectangle", "tshirt", "trousers")
+
+# An even number of cells per side: then the checkerboard is mirror-symmetric, every corner vertex
+# belongs to two triangles (a corner held by a single triangle flips over and stretches 35 % when
+# folded) and the centre is a vertex. 15 x 15 keeps the spacing close to the garments' 0.02 m.
+_TOWEL_VERTICES_PER_SIDE = 15
+# Vertices aimed at for a garment; cell rounding puts actual counts within about 10 % of this.
+_GARMENT_VERTICES = 290
+
+
+@dataclass(frozen=True, eq=False)  # eq=False: field-wise == on arrays would raise, not compare
+class ClothMesh:
+    """A flat triangle mesh of one cloth at rest.
+
+    vertices: (N, 3) float64 rest positions in metres (z == 0 until `transformed` moves them).
+    triangles: (F, 3) int32 vertex indices, counter-clockwise seen from +z.
+    keypoints: semantic name -> vertex index (the particles the oracle picks and places).
+    spacing: grid edge length in metres along x (along y too, except for the rectangle).
+    The arrays are stored as private read-only copies: `frozen` alone would not stop in-place
+    edits of an array shared between environments.
+    """
+
+    kind: str
+    vertices: np.ndarray
+    triangles: np.ndarray
+    keypoints: dict[str, int]
+    spacing: float
+
+    def __post_init__(self) -> None:
+        for name, dtype in (("vertices", np.float64), ("triangles", np.int32)):
+            array = np.array(getattr(self, name), dtype=dtype)  # always a copy
+            array.setflags(write=False)
+            object.__setattr__(self, name, array)
+        object.__setattr__(self, "keypoints", dict(self.keypoints))
+
+    def edges(self) -> np.ndarray:
+        """(E, 2) int32 unique undirected triangle edges, each row sorted ascending."""
+        pairs = self.triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+        return np.unique(np.sort(pairs, axis=1), axis=0).astype(np.int32)
+
+    def rest_lengths(self) -> np.ndarray:
+        """(E,) length in metres of each row of `edges()` in this mesh's positions."""
+        e = self.edges()
+        return np.linalg.norm(self.vertices[e[:, 1]] - self.vertices[e[:, 0]], axis=1)
+
+    def transformed(self, angle_rad: float, offset_xy: tuple[float, float]) -> ClothMesh:
+        """Copy rotated by angle_rad about the z axis through the origin, then shifted by offset_xy.
+
+        Triangles and keypoints are unchanged: a pose change does not relabel particles.
+        """
+        c, s = np.cos(angle_rad), np.sin(angle_rad)
+        rotation = np.array([[c, -s], [s, c]])
+        vertices = self.vertices.copy()
+        vertices[:, :2] = vertices[:, :2] @ rotation.T + np.asarray(offset_xy, dtype=np.float64)
+        return ClothMesh(self.kind, vertices, self.triangles, self.keypoints, self.spacing)
+
+
+def _grid_mesh(
+    kind: str, keep: np.ndarray, hx: float, hy: float, keypoint_nodes: dict[str, tuple[int, int]]
+) -> ClothMesh:
+    """Mesh from a (rows, cols) boolean mask of kept cells; keypoints given as (row, col) nodes.
+
+    Cell (r, c) spans grid nodes r..r+1 (y) and c..c+1 (x); node (r, c) sits at (c * hx, r * hy).
+    """
+    rows, cols = keep.shape
+    used = np.zeros((rows + 1, cols + 1), dtype=bool)  # a node is used by any of its <= 4 cells
+    for dr, dc in ((0, 0), (0, 1), (1, 0), (1, 1)):
+        used[dr : dr + rows, dc : dc + cols] |= keep
+    index = np.full(used.shape, -1, dtype=np.int64)
+    index[used] = np.arange(np.count_nonzero(used))  # boolean assignment runs row-major
+
+    node_r, node_c = np.nonzero(used)
+    xy = np.column_stack([node_c * hx, node_r * hy]).astype(np.float64)
+    xy -= xy.mean(axis=0)
+    vertices = np.column_stack([xy, np.zeros(len(xy))])
+
+    r, c = np.nonzero(keep)
+    bl, br = index[r, c], index[r, c + 1]
+    tl, tr = index[r + 1, c], index[r + 1, c + 1]
+    rising = (r + c) % 2 == 0  # diagonal bottom-left -> top-right, else the other one
+    # A convex outline corner (a node of a single cell) held by one triangle flips over when it is
+    # picked: give such a corner's cell the diagonal through it, whatever the checkerboard says.
+    cells_at_node = np.zeros((rows + 1, cols + 1), dtype=np.int64)
+    for dr, dc in ((0, 0), (0, 1), (1, 0), (1, 1)):
+        cells_at_node[dr : dr + rows, dc : dc + cols] += keep
+    lone = cells_at_node == 1
+    rising = np.where(lone[r, c] | lone[r + 1, c + 1], True, rising)
+    rising = np.where(lone[r, c + 1] | lone[r + 1, c], False, rising)[:, None]
+    first = np.where(rising, np.column_stack([bl, br, tr]), np.column_stack([bl, br, tl]))
+    second = np.where(rising, np.column_stack([bl, tr, tl]), np.column_stack([br, tr, tl]))
+    triangles = np.stack([first, second], axis=1).reshape(-1, 3).astype(np.int32)
+
+    keypoints = {name: int(index[node]) for name, node in keypoint_nodes.items()}
+    if min(keypoints.values()) < 0:  # a builder bug: a keypoint on a dropped node
+        raise RuntimeError(f"{kind} keypoints off the mesh: {keypoints}")
+    return ClothMesh(kind, vertices, triangles, keypoints, float(hx))
+
+
+def _towel_keypoints(n_rows: int, n_cols: int) -> dict[str, tuple[int, int]]:
+    """Row-major 3x3 keypoint grid (REFERENCE order 0..8) of a full n_rows x n_cols vertex grid.
+
+    Middles use node n // 2, the deterministic nearest-to-midpoint choice for even counts.
+    """
+    ys = {"top": n_rows - 1, "": n_rows // 2, "bottom": 0}
+    xs = {"left": 0, "": n_cols // 2, "right": n_cols - 1}
+    nodes = {}
+    for y_name, r in ys.items():
+        for x_name, c in xs.items():
+            name = "_".join(p for p in (y_name, x_name) if p) or "centre"
+            nodes[name] = (r, c)
+    return nodes
+
+
+def square_cloth(side: float = 0.30) -> ClothMesh:
+    """The square towel: 15 x 15 vertices over side x side metres."""
+    n = _TOWEL_VERTICES_PER_SIDE
+    keep = np.ones((n - 1, n - 1), dtype=bool)
+    h = side / (n - 1)
+    return _grid_mesh("square", keep, h, h, _towel_keypoints(n, n))
+
+
+def _rectangle_cloth(long_side: float, ratio: float) -> ClothMesh:
+    """Long side along x with 15 vertices; rows chosen so the y spacing nearly matches x's."""
+    cols = _TOWEL_VERTICES_PER_SIDE - 1
+    rows = _even_cells(cols * ratio, 1.0)  # 10 or 12 rows for ratios 0.7-0.9
+    keep = np.ones((rows, cols), dtype=bool)
+    hx, hy = long_side / cols, ratio * long_side / rows  # the ratio stays exact, cells not square
+    return _grid_mesh("rectangle", keep, hx, hy, _towel_keypoints(rows + 1, cols + 1))
+
+
+def _spacing_for_vertices(area: float, boundary: float, n_vertices: int) -> float:
+    """Grid spacing h at which an outline holds about n_vertices = area / h^2 + boundary / h + 1 nodes.
+
+    For an a x b-cell rectangle that count is exact, (a + 1)(b + 1), with boundary = half the
+    perimeter; callers pass the terms of their own outline. Solved as a quadratic in 1 / h.
+    """
+    inv_h = (-boundary + np.sqrt(boundary**2 + 4.0 * area * (n_vertices - 1))) / (2.0 * area)
+    return float(1.0 / inv_h)
+
+
+def _cells(length: float, h: float, minimum: int = 1) -> int:
+    return max(minimum, round(length / h))
+
+
+def _even_cells(length: float, h: float, minimum: int = 2) -> int:
+    """Even cell count, so a left-right symmetric outline has a node on its centre line."""
+    return max(minimum, 2 * round(length / (2.0 * h)))
+
+
+def _tshirt(
+    body_width: float, body_length: float, sleeve_length: float, sleeve_height: float, neck_width: float
+) -> ClothMesh:
+    """Body rectangle, a sleeve out from each shoulder, neck notch one cell deep (sizes in metres)."""
+    # Body (b + 1)(l + 1) nodes plus each sleeve s (sh + 1); the neck notch removes a handful.
+    h = _spacing_for_vertices(
+        body_width * body_length + 2.0 * sleeve_length * sleeve_height,
+        body_width + body_length + 2.0 * sleeve_length,
+        _GARMENT_VERTICES,
+    )
+    # Snap the overall width (the largest dimension) rather than each sleeve, so rounding errors
+    # do not add up across body and sleeves; both widths are even, so the sleeves match.
+    body_c = _even_cells(body_width, h, 6)
+    sleeve_c = max(1, (_even_cells(body_width + 2.0 * sleeve_length, h) - body_c) // 2)
+    rows = _cells(body_length, h, 4)
+    sleeve_r = min(_cells(sleeve_height, h, 2), rows - 2)  # leave a side seam below the armpit
+    neck_c = min(_even_cells(neck_width, h), body_c - 4)  # keep two cells of shoulder each side
+    left, right = sleeve_c, sleeve_c + body_c  # body edges, as node columns
+    centre = left + body_c // 2
+
+    keep = np.zeros((rows, body_c + 2 * sleeve_c), dtype=bool)
+    keep[:, left:right] = True
+    keep[rows - sleeve_r :, :] = True
+    keep[rows - 1, centre - neck_c // 2 : centre + neck_c // 2] = False
+
+    tip_r = rows - sleeve_r  # the sleeve's bottom edge, where its outer corner is picked
+    # Mirror each tip across its side seam; clamp to its own half of the body so targets differ.
+    left_target = min(left + sleeve_c, centre - 1)
+    right_target = max(right - sleeve_c, centre + 1)
+    nodes = {
+        "left_sleeve_tip": (tip_r, 0),
+        "right_sleeve_tip": (tip_r, right + sleeve_c),
+        "left_sleeve_target": (tip_r, left_target),
+        "right_sleeve_target": (tip_r, right_target),
+        "bottom_left": (0, left),
+        "bottom_right": (0, right),
+        "left_shoulder": (rows, left),
+        "right_shoulder": (rows, right),
+        "collar": (rows - 1, centre),  # bottom of the neck notch
+    }
+    return _grid_mesh("tshirt", keep, h, h, nodes)
+
+
+def _trousers(waist_width: float, length: float, rise: float) -> ClothMesh:
+    """Full-width band from the waist down to the crotch, then two straight legs (sizes in metres)."""
+    gap = 2  # crotch gap in cells: the smallest even width, so the crotch node is on the centre line
+    # A full c x r-cell rectangle has (c + 1)(r + 1) nodes; a two-cell gap down the legs removes
+    # one node per leg row, leaving c r + c + rise_rows + 1.
+    h = _spacing_for_vertices(waist_width * length, waist_width + rise, _GARMENT_VERTICES)
+    cols = _even_cells(waist_width, h, gap + 2)
+    rows = _cells(length, h, 4)
+    rise_r = min(_cells(rise, h, 2), rows - 2)
+    leg_c = (cols - gap) // 2
+    crotch_r = rows - rise_r
+
+    keep = np.ones((rows, cols), dtype=bool)
+    keep[:crotch_r, leg_c : leg_c + gap] = False
+    nodes = {
+        "waist_left": (rows, 0),
+        "waist_right": (rows, cols),
+        "waist_centre": (rows, cols // 2),
+        "left_hem_outer": (0, 0),
+        "left_hem_inner": (0, leg_c),
+        "right_hem_inner": (0, leg_c + gap),
+        "right_hem_outer": (0, cols),
+        "crotch": (crotch_r, cols // 2),
+    }
+    return _grid_mesh("trousers", keep, h, h, nodes)
+
+
+def make_cloth(kind: str, rng: np.random.Generator) -> ClothMesh:
+    """Draws one random instance of the given kind (proportions randomised, ranges in module doc).
+
+    The draws use only `rng`, in a fixed order, so the same generator state gives identical arrays.
+    """
+    if kind == "square":
+        return square_cloth(rng.uniform(0.28, 0.32))
+    if kind == "rectangle":
+        return _rectangle_cloth(rng.uniform(0.30, 0.32), rng.uniform(0.7, 0.9))
+    if kind == "tshirt":
+        body_width, body_length = rng.uniform(0.26, 0.30), rng.uniform(0.28, 0.35)
+        sleeve_length, sleeve_height = rng.uniform(0.07, 0.10), rng.uniform(0.08, 0.12)
+        return _tshirt(body_width, body_length, sleeve_length, sleeve_height, rng.uniform(0.08, 0.11))
+    if kind == "trousers":
+        return _trousers(rng.uniform(0.28, 0.34), rng.uniform(0.40, 0.50), rng.uniform(0.09, 0.12))
+    raise ValueError(f"unknown cloth kind {kind!r}; expected one of {', '.join(CLOTH_KINDS)}")
