@@ -1,0 +1,37 @@
+"""`bench list`: families, sub-tasks, splits with their instruction counts, execution modes."""
+from __future__ import annotations
+
+from tasks import instructions
+from tasks.families import FAMILIES, FAMILY_IDS, SPLITS
+from tasks.scene import MODES
+
+
+def describe() -> dict:
+    families = []
+    for family_id in FAMILY_IDS:
+        family = FAMILIES[family_id]
+        # The trousers' waist-to-hem fold has a variant per side under one sub-task id: list it once.
+        subtasks = {s.id: s for s in reversed(family.subtasks.values())}
+        families.append({
+            "family": family_id,
+            "cloth": family.cloth_kind,
+            "lift_m": family.lift_m,
+            "rotation_deg": list(family.rotation_deg),
+            "subtasks": [{"id": s.id, "role": s.role, "moves": [[m.pick, m.target, m.gamma] for m in s.moves]}
+                         for s in reversed(subtasks.values())],
+            "instructions": {split: len(instructions.instruction_set(family_id, split)) for split in SPLITS},
+        })
+    return {"families": families, "splits": list(SPLITS), "modes": list(MODES)}
+
+
+def format_listing(listing: dict) -> str:
+    lines = [f"{'family':<10}{'cloth':<11}" + "".join(f"{s:>21}" for s in listing["splits"]), "-" * 94]
+    for family in listing["families"]:
+        counts = "".join(f"{family['instructions'][s]:>21}" for s in listing["splits"])
+        lines.append(f"{family['family']:<10}{family['cloth']:<11}{counts}")
+        for subtask in family["subtasks"]:
+            moves = ", ".join(f"{p}->{t} (gamma {g})" for p, t, g in subtask["moves"])
+            lines.append(f"    {subtask['id']:<26}{subtask['role']:<8}{moves}")
+    lines.append("")
+    lines.append("modes: " + ", ".join(listing["modes"]) + "   (arm: Kinova arm with IK, the default; picker: floating gripper)")
+    return "\n".join(lines)

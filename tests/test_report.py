@@ -1,0 +1,244 @@
+"""Wilson intervals, summary rows, summary.json validation and the generated report files."""
+
+from __future__ import annotations
+
+import json
+import random
+import subprocess
+import sys
+from dataclasses import fields
+from pathlib import Path
+
+import pytest
+
+from benchmark.capacity import Capacity
+from benchmark.report import (
+    FAMILIES,
+    PAPER_TABLE_II,
+    SPLITS,
+    SummaryError,
+    _CAPACITY_TYPES,
+    build_reports,
+    load_summary,
+    make_summary,
+    summary_rows,
+    write_summary,
+)
+from benchmark.stats import wilson_interval
+
+REPORT_COMMAND = "bench report runs/ours-100 runs/oracle --out reports/"
+
+
+# ------------------------------------------------------------------ wilson_interval
+
+
+def test_wilson_known_values() -> None:
+    low, high = wilson_interval(0, 50)
+    assert low == 0.0 and high == pytest.approx(0.0714, abs=1e-4)
+    low, high = wilson_interval(50, 50)
+    assert low == pytest.approx(0.9287, abs=1e-4) and high == 1.0
+    low, high = wilson_interval(25, 50)
+    assert low == pytest.approx(0.366, abs=1e-3) and high == pytest.approx(0.634, abs=1e-3)
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+
+
+@pytest.mark.parametrize(
+    ("successes", "n", "z", "message"),
+    [(51, 50, 1.96, "exceed"), (-1, 50, 1.96, "successes"), (1, -2, 1.96, "n must"),
+     (1.5, 50, 1.96, "integer"), (True, 50, 1.96, "bool"), (1, 50, 0.0, "z must")],
+)
+def test_wilson_rejects_bad_input(successes: object, n: object, z: float, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        wilson_interval(successes, n, z)  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------------ summary_rows
+
+
+def _episode(family: str, split: str, success: bool, iou: bool = True, error: float | None = 0.005,
+             reason: str | None = None) -> dict:
+    return {"family": family, "split": split, "success": success, "iou_success": iou,
+            "final_error_m": error, "failure_reason": reason}
+
+
+def test_summary_rows_counts_and_order() -> None:
+    records = [
+        _episode("trousers", "seen", True),
+        _episode("corner", "unseen-tasks", False, iou=False, error=0.02),
+        _episode("corner", "seen", True, error=0.004),
+        _episode("corner", "seen", False, iou=False, error=None, reason="unstable simulation"),
+        _episode("corner", "seen", True, error=0.006),
+        _episode("half", "unseen-instructions", True),
+    ]
+    rows = summary_rows(records, known_failure_reasons=["unstable simulation", "grasp missed"])
+    assert [(r["family"], r["split"]) for r in rows] == [
+        ("corner", "seen"), ("corner", "unseen-tasks"), ("half", "unseen-instructions"), ("trousers", "seen"),
+    ]
+    corner_seen = rows[0]
+    assert corner_seen["episodes"] == 3 and corner_seen["successes"] == 2
+    assert corner_seen["success_rate"] == pytest.approx(2 / 3)
+    assert corner_seen["ci95"] == pytest.approx(list(wilson_interval(2, 3)))
+    assert corner_seen["iou_successes"] == 2
+    assert corner_seen["mean_error_m"] == pytest.approx(0.005)  # the None error is left out
+    assert corner_seen["failed_episodes"] == 1
+    assert corner_seen["failure_reasons"] == {"unstable simulation": 1, "grasp missed": 0}
+    assert rows[1]["successes"] == 0 and rows[1]["failed_episodes"] == 0
+
+
+def test_summary_rows_rejects_bad_records() -> None:
+    with pytest.raises(ValueError, match="record 0: missing key 'iou_success'"):
+        summary_rows([{"family": "corner", "split": "seen", "success": True,
+                       "final_error_m": None, "failure_reason": None}])
+    with pytest.raises(ValueError, match="unknown family"):
+        summary_rows([_episode("towel", "seen", True)])
+    with pytest.raises(ValueError, match="finite"):
+        summary_rows([_episode("corner", "seen", True, error=float("nan"))])
+
+
+# ------------------------------------------------------------------ synthetic runs
+
+
+def _random_episodes(rng: random.Random, families: tuple[str, ...], splits: tuple[str, ...],
+                     p_success: float, n: int = 50) -> list[dict]:
+    episodes = []
+    for family in families:
+        for split in splits:
+            for _ in range(n):
+                success = rng.random() < p_success
+                episodes.append(_episode(family, split, success, iou=success or rng.random() < 0.5,
+                                         error=rng.uniform(0.001, 0.03)))
+    return episodes
+
+
+def _capacity() -> Capacity:
+    return Capacity(params_total=53_550_000, params_trainable=40_000_000, params_frozen=13_550_000,
+                    macs=17_000_000_000, flops=34_000_000_000,
+                    flops_by_op={"aten.addmm": 30_000_000_000, "aten.bmm": 4_000_000_000},
+                    latency_ms_median=41.5, latency_ms_p95=47.25, latency_calls=50, warmup_calls=5,
+                    threads=2, compiled=False, device="cpu: test CPU")
+
+
+def _write_runs(root: Path, with_capacity: bool = True) -> list[Path]:
+    rng = random.Random(1234)  # local generator: no global random state
+    common = {"mode": "picker", "versions": {"langfold": "0.1.0", "mujoco": "4.0.1", "python": "3.11.7"},
+              "throughput": {"episodes_per_min": 10.0, "actions_per_min": 40.0, "wall_s": 300.0}}
+    ours = make_summary(policy="ours", checkpoint="ckpt/ours-100.pt", demos=100, config_hash="abc123",
+                        command="bench run --policy ours --demos 100", episodes=_random_episodes(rng, FAMILIES, SPLITS, 0.7),
+                        capacity=_capacity() if with_capacity else None, text_encoder="all-MiniLM-L6-v2",
+                        image_size=(128, 128), **common)
+    oracle = make_summary(policy="oracle", config_hash="def456", command="bench run --policy oracle",
+                          episodes=_random_episodes(rng, ("corner", "triangle"), ("seen",), 1.0), **common)
+    return [write_summary(root / "ours-100", ours).parent, write_summary(root / "oracle", oracle).parent]
+
+
+def test_write_and_load_roundtrip(tmp_path: Path) -> None:
+    run_dir = _write_runs(tmp_path)[0]
+    loaded = load_summary(run_dir)
+    assert loaded["schema"] == 1 and loaded["policy"] == "ours"
+    assert loaded["capacity"]["flops"] == 34_000_000_000
+    assert len(loaded["rows"]) == len(FAMILIES) * len(SPLITS)
+
+
+def test_build_reports_writes_all_files(tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")  # figures need the optional "report" extra
+    run_dirs = _write_runs(tmp_path / "runs")
+    out = tmp_path / "reports"
+    counts = {family: {split: 10 + i for i, split in enumerate(SPLITS)} for family in FAMILIES}
+    written = build_reports(run_dirs, out, REPORT_COMMAND, instruction_counts=counts)
+
+    expected = {f"table{i}.{ext}" for i in (1, 2, 3) for ext in ("md", "tex")}
+    expected |= {"README.md", "success_by_family.png", "latency_vs_flops.png"}
+    assert {p.name for p in written} == expected
+    assert all(p.is_file() and p.stat().st_size > 0 for p in written)
+    for png in ("success_by_family.png", "latency_vs_flops.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    ours = load_summary(run_dirs[0])
+    corner_seen = next(r for r in ours["rows"] if (r["family"], r["split"]) == ("corner", "seen"))
+    lo, hi = corner_seen["ci95"]
+    cell = (f"{100 * corner_seen['success_rate']:.1f}% ({corner_seen['successes']}/50, "
+            f"CI {100 * lo:.1f}–{100 * hi:.1f})")
+    table2 = (out / "table2.md").read_text()
+    assert cell in table2
+    assert "(50/50" in table2  # the oracle rows
+    assert "paper %" in table2
+    # ours, 100 demos, unseen-tasks, corner: the paper's 36.0 must sit in the paper column.
+    unseen_task_row = next(line for line in table2.splitlines() if line.startswith("| unseen tasks | R1 |"))
+    assert f"| {PAPER_TABLE_II['Ours (full method)']['unseen-tasks']['corner'][100]:.1f} |" in unseen_task_row
+    oracle_row = next(line for line in table2.splitlines() if line.startswith("| seen instructions | R2 |"))
+    assert "—" in oracle_row  # the oracle has no paper row
+
+    table1 = (out / "table1.md").read_text()
+    assert "| corner | 10 | 11 | 12 | 192 | 48 | 64 |" in table1
+    table3 = (out / "table3.md").read_text()
+    assert "53.55" in table3 and "34.00" in table3 and "41.5 / 47.2" in table3
+    assert "\\begin{tabular}" in (out / "table2.tex").read_text()
+
+    readme = (out / "README.md").read_text()
+    assert readme.count(f"Produced by: `{REPORT_COMMAND}`") >= 4  # top and under each table
+    assert "abc123" in readme and "def456" in readme and str(run_dirs[0]) in readme
+    assert table2.strip() in readme and table1.strip() in readme and table3.strip() in readme
+    assert "## Differences from the paper" in readme
+    assert "all-MiniLM-L6-v2" in readme and "128x128" in readme
+
+
+def test_build_reports_without_capacity_or_instruction_module(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    run_dirs = _write_runs(tmp_path / "runs", with_capacity=False)
+    # A None entry in sys.modules makes `import tasks.instructions` raise ImportError.
+    monkeypatch.setitem(sys.modules, "tasks.instructions", None)
+    written = build_reports(run_dirs, tmp_path / "out", REPORT_COMMAND)
+    assert "latency_vs_flops.png" not in {p.name for p in written}
+    readme = (tmp_path / "out" / "README.md").read_text()
+    assert "latency_vs_flops.png` skipped" in readme
+    assert "could not be imported" in readme
+    assert "| corner | — | — | — | 192 | 48 | 64 |" in readme
+
+
+def test_missing_keys_name_file_and_key(tmp_path: Path) -> None:
+    run_dir = _write_runs(tmp_path)[0]
+    path = run_dir / "summary.json"
+    original = json.loads(path.read_text())
+
+    broken = dict(original)
+    del broken["config_hash"]
+    path.write_text(json.dumps(broken))
+    with pytest.raises(SummaryError) as info:
+        load_summary(run_dir)
+    assert str(path) in str(info.value) and "'config_hash'" in str(info.value)
+    with pytest.raises(SummaryError, match="config_hash"):
+        build_reports([run_dir], tmp_path / "out", REPORT_COMMAND, instruction_counts={})
+
+    broken = json.loads(json.dumps(original))
+    del broken["rows"][2]["successes"]
+    path.write_text(json.dumps(broken))
+    with pytest.raises(SummaryError, match=r"rows\[2\]\.successes"):
+        load_summary(run_dir)
+
+    broken = json.loads(json.dumps(original))
+    del broken["capacity"]["latency_ms_p95"]
+    path.write_text(json.dumps(broken))
+    with pytest.raises(SummaryError, match=r"capacity\.latency_ms_p95"):
+        load_summary(run_dir)
+
+    with pytest.raises(FileNotFoundError, match="summary.json"):
+        load_summary(tmp_path / "nowhere")
+
+
+def test_inconsistent_rate_is_rejected(tmp_path: Path) -> None:
+    run_dir = _write_runs(tmp_path)[0]
+    path = run_dir / "summary.json"
+    summary = json.loads(path.read_text())
+    summary["rows"][0]["success_rate"] = 0.123456
+    with pytest.raises(SummaryError, match=r"rows\[0\]\.success_rate"):
+        write_summary(run_dir, summary)
+
+
+def test_capacity_schema_matches_dataclass() -> None:
+    assert set(_CAPACITY_TYPES) == {f.name for f in fields(Capacity)}
+
+
+def test_report_stats_capacity_import_without_torch() -> None:
+    code = ("import sys, benchmark.report, benchmark.stats, benchmark.capacity; "
+            "bad = [m for m in ('torch', 'matplotlib') if m in sys.modules]; "
+            "assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])
