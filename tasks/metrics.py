@@ -61,3 +61,21 @@ def edge_strain(vertices: np.ndarray, edges: np.ndarray, rest_lengths: np.ndarra
     """Relative stretch |l / l0 - 1| of every mesh edge."""
     lengths = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
     return np.abs(lengths / rest_lengths - 1.0)
+
+
+def layer_penetration(before: np.ndarray, after: np.ndarray, spacing_m: float, min_separation_m: float) -> float:
+    """Fraction of the folded flap that ended up *below* the layer it was laid on, after one move.
+
+    The flap is what moved more than two grid spacings, the base what moved less than half of one. A flap
+    vertex overlapping a base vertex in the top-down view (closer than half a spacing) must lie at least
+    `min_separation_m` (a vertex radius) above it: self-collision keeps layers two radii apart, and
+    without it the flap sinks into or below the base (25-50 % below, REFERENCE section 6).
+    """
+    displacement = np.linalg.norm(after[:, :2] - before[:, :2], axis=1)
+    flap = np.nonzero(displacement > 2 * spacing_m)[0]
+    base = np.nonzero(displacement < 0.5 * spacing_m)[0]
+    if len(flap) == 0 or len(base) == 0:
+        return 0.0
+    gaps = np.linalg.norm(after[flap, None, :2] - after[None, base, :2], axis=2)
+    below = (gaps < 0.5 * spacing_m) & (after[flap, None, 2] < after[None, base, 2] + min_separation_m)
+    return float(below.any(axis=1).mean())

@@ -23,11 +23,13 @@ class ClothMaterial:
     """Shell material of the cloth; areal density makes garments as light per square metre as the towel."""
     areal_density_kg_m2: float = 0.06 / 0.30**2
     radius_m: float = 0.003
-    young_pa: float = 5e4
+    young_pa: float = 2e5      # 4x REFERENCE's 5e4: strain during a carry 4-9 % instead of 10-30 %, less spring-back
     poisson: float = 0.2
     thickness_m: float = 1e-3
     damping: float = 1e-3
     friction: float = 0.8
+    self_collision: bool = True  # off only to show what goes wrong: folded layers pass through
+    elastic2d: str = "both"     # "both": stretch and bending; "stretch": a limp cloth that keeps its creases
 
 
 @dataclass(frozen=True)
@@ -84,8 +86,8 @@ class Scene:
                                    point=points.ravel().tolist(), element=np.asarray(triangles).ravel().tolist(),
                                    radius=material.radius_m, mass=mass, rgba=[0.2, 0.45, 0.8, 1.0])
         cloth.elasticity.set_attributes(young=material.young_pa, poisson=material.poisson,
-                                        thickness=material.thickness_m, elastic2d="both", damping=material.damping)
-        cloth.contact.set_attributes(condim=3, friction=[material.friction], selfcollide="auto")
+                                        thickness=material.thickness_m, elastic2d=material.elastic2d, damping=material.damping)
+        cloth.contact.set_attributes(condim=3, friction=[material.friction], selfcollide="auto" if material.self_collision else "none")
 
         self.arm = None
         if mode == "picker":
