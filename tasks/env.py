@@ -21,7 +21,7 @@ from tasks.camera import CameraInfo, cloth_mask, visible_point_cloud
 from tasks.cloth import ClothMesh, make_cloth
 from tasks.families import FAMILY_IDS, SPLITS, Move, SubTask, check_split, get_family, policy_acts
 from tasks.metrics import mean_particle_error
-from tasks.primitive import InvalidActionError, PickPlace, PrimitiveConfig, PrimitiveReport, UnstableSimulationError, execute
+from tasks.primitive import PickPlace, PrimitiveConfig, PrimitiveReport, UnstableSimulationError, check_stable, execute
 from tasks.scene import MODES, Scene, SceneConfig
 
 STREAMS = {"eval": 0, "train": 1}
@@ -148,9 +148,15 @@ class FoldingEnv(dm_env.Environment):
         import mujoco
         self.close()
         self.scene = Scene(self.cloth.vertices, self.cloth.triangles, self.spec.mode, self.scene_config)
+        self.history, self.failure, self._step = [], None, 0
+        warnings_before = [w.number for w in self.scene.data.warning]
         for _ in range(SETTLE_AT_RESET_STEPS):
             mujoco.mj_step(self.scene.model, self.scene.data)
-        self.history, self.failure, self._step = [], None, 0
+        try:
+            check_stable(self.scene.data, warnings_before)
+        except UnstableSimulationError as error:
+            self.failure = str(error)
+            return dm_env.TimeStep(dm_env.StepType.LAST, 0.0, 0.0, self.observation())
         return dm_env.restart(self.observation())
 
     def step(self, action: PickPlace) -> dm_env.TimeStep:

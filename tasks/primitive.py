@@ -50,7 +50,7 @@ class PickPlace:
 @dataclass(frozen=True)
 class PrimitiveConfig:
     grasp_threshold_m: float = 0.02
-    carry_speed_m_s: float = 0.5        # mean speed along the arc; sets the carry duration
+    carry_speed_m_s: float = 0.5        # mean speed along the arc; 0.8 is 30 % faster but overstretches (39 %) a triangle fold
     min_carry_s: float = 0.35
     place_clearance_m: float = 0.006    # lower the grasped vertex onto, not into, the layer beneath
     hold_steps: int = 10                # let the cloth follow before opening
@@ -126,12 +126,12 @@ def execute(scene: Scene, action: PickPlace, default_lift_m: float, rest_lengths
         sim_steps += 1
         strain = edge_strain(data.xpos[scene.vertex_body_ids], edges, rest_lengths)
         max_strain = max(max_strain, float(strain.max()))
-        _check_stable(data, warnings_before)
+        check_stable(data, warnings_before)
     for _ in range(config.hold_steps):
         _move_gripper(scene, end, np.zeros(3))
         mujoco.mj_step(model, data)
         sim_steps += 1
-    _check_stable(data, warnings_before)
+    check_stable(data, warnings_before)
     data.eq_active[scene.grasp_eq_id] = 0
 
     settle_steps, quiet = 0, 0
@@ -143,7 +143,7 @@ def execute(scene: Scene, action: PickPlace, default_lift_m: float, rest_lengths
         settle_steps += 1
         speed = np.linalg.norm(data.qvel[dof], axis=1).max()
         quiet = quiet + 1 if speed < config.settle_speed_m_s else 0
-    _check_stable(data, warnings_before)
+    check_stable(data, warnings_before)
     if scene.arm is not None:
         scene.arm.home(data)
         mujoco.mj_forward(model, data)
@@ -161,7 +161,8 @@ def _move_gripper(scene: Scene, target: np.ndarray, velocity: np.ndarray, telepo
         scene.arm.control(scene.data, target, velocity)
 
 
-def _check_stable(data, warnings_before: list[int]) -> None:
+def check_stable(data, warnings_before: list[int]) -> None:
+    """Raises UnstableSimulationError if any MuJoCo warning count grew (MuJoCo resets silently on NaN)."""
     import mujoco
     for index, (before, warning) in enumerate(zip(warnings_before, data.warning)):
         if warning.number > before:

@@ -1,0 +1,178 @@
+"""Physical sanity of every family's oracle episode, determinism of every registered task, instability.
+
+Bounds (also in the README):
+- no folded layer passes through another: after every move at most 3 % of the flap lies less than one
+  vertex radius above a base vertex it covers (near the crease the layers meet); without
+  self-collision it is 25-100 %;
+- edge strain |l/l0 - 1| stays below 20 % during every carry (the hanging flap) and 10 % at rest after
+  the episode;
+- nothing sinks through the table: every vertex centre stays above -radius (its sphere touches the top);
+- the picked keypoint is within 1 cm of its place point when the gripper opens;
+- no MuJoCo warning in any step.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import tasks  # noqa: F401  (chooses the headless GL backend before mujoco loads)
+from tasks import suite
+from tasks.env import FoldingEnv, TaskSpec
+from tasks.families import FAMILY_IDS
+from tasks.metrics import edge_strain, layer_penetration
+from tasks.primitive import InvalidActionError, PickPlace
+from tasks.scene import ClothMaterial, SceneConfig
+
+CARRY_STRAIN_BOUND = 0.20
+PENETRATION_BOUND = 0.03
+REST_STRAIN_BOUND = 0.10
+LANDING_BOUND_M = 0.01
+
+
+class ReleaseProbe:
+    """Records where the grasped vertex is at the moment the gripper opens."""
+
+    def __init__(self, env: FoldingEnv):
+        import mujoco
+        self.env, self.at_release, self._step = env, [], mujoco.mj_step
+        self._was_active = False
+
+    def __enter__(self):
+        import mujoco
+        probe = self
+
+        def step(model, data):
+            scene = probe.env.scene
+            active = bool(data.eq_active[scene.grasp_eq_id])
+            if probe._was_active and not active:
+                probe.at_release.append(data.xpos[model.eq_obj2id[scene.grasp_eq_id]].copy())
+            probe._was_active = active
+            probe._step(model, data)
+        mujoco.mj_step = step
+        return self
+
+    def __exit__(self, *exc):
+        import mujoco
+        mujoco.mj_step = self._step
+
+
+@pytest.fixture(scope="module", params=FAMILY_IDS)
+def oracle_episode(request):
+    env = FoldingEnv(TaskSpec(request.param, instance=1, split="seen", mode="picker"))
+    timestep = env.reset()
+    moves = []
+    with ReleaseProbe(env) as probe:
+        while not timestep.last():
+            before = env.cloth_positions()
+            action = env.oracle_action()
+            timestep = env.step(action)
+            moves.append((before, env.cloth_positions(), action.validated()))
+    yield env, moves, probe.at_release
+    env.close()
+
+
+def test_oracle_episode_is_stable(oracle_episode):
+    env, moves, _ = oracle_episode
+    assert env.failure is None
+    assert all(w.number == 0 for w in env.scene.data.warning), [w.number for w in env.scene.data.warning]
+    assert len(moves) == len(env.plan)
+
+
+def test_no_layer_passes_through_another(oracle_episode):
+    env, moves, _ = oracle_episode
+    radius = env.scene_config.material.radius_m
+    fractions = [layer_penetration(before, after, env.cloth.spacing, radius) for before, after, _ in moves]
+    assert max(fractions) <= PENETRATION_BOUND, fractions
+
+
+def test_edge_strain_bounded(oracle_episode):
+    env, moves, _ = oracle_episode
+    carry = [record.report.max_edge_strain for record in env.history]
+    assert max(carry) < CARRY_STRAIN_BOUND, carry
+    rest = edge_strain(moves[-1][1], env.cloth.edges(), env.cloth.rest_lengths())
+    assert rest.max() < REST_STRAIN_BOUND
+
+
+def test_nothing_sinks_through_the_table(oracle_episode):
+    env, moves, _ = oracle_episode
+    radius = env.scene_config.material.radius_m
+    assert min(after[:, 2].min() for _, after, _ in moves) > -radius
+
+
+def test_picked_keypoint_reaches_its_target(oracle_episode):
+    env, moves, at_release = oracle_episode
+    assert len(at_release) == len(moves)
+    for (_, _, action), released in zip(moves, at_release):
+        assert np.linalg.norm(released[:2] - action.place[:2]) < LANDING_BOUND_M
+
+
+def test_self_collision_is_what_keeps_layers_apart():
+    # The penetration check must be able to fail: without self-collision the folded corner sinks in.
+    env = FoldingEnv(TaskSpec("corner", 1, "seen", "picker"),
+                     scene_config=SceneConfig(material=ClothMaterial(self_collision=False)))
+    env.reset()
+    before = env.cloth_positions()
+    env.step(env.oracle_action())
+    assert layer_penetration(before, env.cloth_positions(), env.cloth.spacing, env.scene_config.material.radius_m) > 0.5
+    env.close()
+
+
+def _first_move_state(name: str) -> np.ndarray:
+    env = suite.load(name, instance=2, mode="picker", seed=7)
+    env.reset()
+    env.step(env.oracle_action())
+    state = env.cloth_positions()
+    env.close()
+    return state
+
+
+@pytest.mark.parametrize("name", suite.names())
+def test_same_spec_gives_bit_identical_states(name):
+    first, second = _first_move_state(name), _first_move_state(name)
+    assert first.tobytes() == second.tobytes()
+
+
+def test_instances_and_streams_differ():
+    a = FoldingEnv(TaskSpec("tshirt", 0)).cloth.vertices
+    b = FoldingEnv(TaskSpec("tshirt", 1)).cloth.vertices
+    c = FoldingEnv(TaskSpec("tshirt", 0, stream="train")).cloth.vertices
+    assert not np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+def test_unstable_simulation_is_a_failed_episode_not_a_crash():
+    # A 40 ms step with a very stiff cloth diverges; MuJoCo would reset silently, we report it.
+    env = FoldingEnv(TaskSpec("corner", 0, "seen", "picker"),
+                     scene_config=SceneConfig(timestep_s=0.04, material=ClothMaterial(young_pa=1e9)))
+    timestep = env.reset()
+    while not timestep.last():
+        timestep = env.step(env.oracle_action())
+    assert env.failure is not None and "unstable simulation" in env.failure and "mjWARN_" in env.failure
+    env.close()
+
+
+@pytest.mark.parametrize("pick, place, words", [
+    ((0.0, 0.0, 0.0), (0.9, 0.0, 0.0), "outside the workspace"),
+    ((np.nan, 0.0, 0.0), (0.0, 0.0, 0.0), "finite"),
+    ((0.0, 0.0), (0.0, 0.0, 0.0), "3 finite numbers"),
+])
+def test_actions_outside_the_workspace_are_refused_and_change_nothing(pick, place, words):
+    env = FoldingEnv(TaskSpec("corner", 0, "seen", "picker"))
+    env.reset()
+    before = env.cloth_positions()
+    with pytest.raises(InvalidActionError, match=words):
+        env.step(PickPlace(np.array(pick), np.array(place)))
+    assert env.cloth_positions().tobytes() == before.tobytes() and env.step_index == 0
+    env.close()
+
+
+def test_arm_mode_episode_folds_like_the_picker():
+    env = FoldingEnv(TaskSpec("corner", 1, "seen", "arm"))
+    timestep = env.reset()
+    with ReleaseProbe(env) as probe:
+        action = env.oracle_action()
+        before = env.cloth_positions()
+        env.step(action)
+    assert env.failure is None
+    assert np.linalg.norm(probe.at_release[0][:2] - action.validated().place[:2]) < LANDING_BOUND_M
+    assert layer_penetration(before, env.cloth_positions(), env.cloth.spacing, env.scene_config.material.radius_m) <= PENETRATION_BOUND
+    env.close()
