@@ -141,6 +141,7 @@ class FoldingEnv(dm_env.Environment):
         self.scene: Scene | None = None
         self.history: list[StepRecord] = []
         self.failure: str | None = None
+        self.on_sim_step = None   # optional callable(k) after every physics step, e.g. to record a video
         self._step = 0
 
     # -- dm_env API ----------------------------------------------------------------------------------
@@ -169,7 +170,8 @@ class FoldingEnv(dm_env.Environment):
         planned = self.plan[self._step]
         lift = self.family.lift_m
         try:
-            report = execute(self.scene, action, lift, self._rest_lengths, self._edges, self.primitive_config)
+            report = execute(self.scene, action, lift, self._rest_lengths, self._edges, self.primitive_config,
+                             self.on_sim_step)
         except UnstableSimulationError as error:
             self.failure = str(error)
             return dm_env.termination(0.0, self.observation())

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -82,8 +83,12 @@ def carry_path(start: np.ndarray, end: np.ndarray, lift_m: float, steps: int) ->
 
 
 def execute(scene: Scene, action: PickPlace, default_lift_m: float, rest_lengths: np.ndarray,
-            edges: np.ndarray, config: PrimitiveConfig = PrimitiveConfig()) -> PrimitiveReport:
-    """Runs one pick-and-place on the scene; raises UnstableSimulationError on a simulator warning."""
+            edges: np.ndarray, config: PrimitiveConfig = PrimitiveConfig(),
+            on_step: Callable[[int], None] | None = None) -> PrimitiveReport:
+    """Runs one pick-and-place on the scene; raises UnstableSimulationError on a simulator warning.
+
+    `on_step(k)` is called after every physics step k (for recording videos; keep it None when timing).
+    """
     import mujoco
 
     started = time.perf_counter()
@@ -124,6 +129,8 @@ def execute(scene: Scene, action: PickPlace, default_lift_m: float, rest_lengths
         _move_gripper(scene, target, target_velocity)
         mujoco.mj_step(model, data)
         sim_steps += 1
+        if on_step is not None:
+            on_step(sim_steps)
         strain = edge_strain(data.xpos[scene.vertex_body_ids], edges, rest_lengths)
         max_strain = max(max_strain, float(strain.max()))
         check_stable(data, warnings_before)
@@ -141,6 +148,8 @@ def execute(scene: Scene, action: PickPlace, default_lift_m: float, rest_lengths
             scene.arm.control(data, end, np.zeros(3))
         mujoco.mj_step(model, data)
         settle_steps += 1
+        if on_step is not None:
+            on_step(sim_steps + settle_steps)
         speed = np.linalg.norm(data.qvel[dof], axis=1).max()
         quiet = quiet + 1 if speed < config.settle_speed_m_s else 0
     check_stable(data, warnings_before)

@@ -1,0 +1,57 @@
+"""`bench speed`: median wall-clock seconds per pick-and-place and per episode, and physics steps per second.
+
+One process, one core: the numbers are what one worker of `bench run` costs. Compare medians and ratios
+from the same run; these machines are noisy.
+"""
+from __future__ import annotations
+
+import statistics
+import time
+
+from tasks.families import FAMILY_IDS
+
+
+def run_speed(families=FAMILY_IDS, modes=("picker", "arm"), instances: int = 2, repeats: int = 1) -> list[dict]:
+    from tasks.env import FoldingEnv, TaskSpec
+
+    rows = []
+    for mode in modes:
+        for family in families:
+            action_s, episode_s, steps, sim_wall = [], [], 0, 0.0
+            for instance in range(instances):
+                for _ in range(repeats):
+                    env = FoldingEnv(TaskSpec(family, instance, "seen", mode))
+                    started = time.perf_counter()
+                    timestep = env.reset()
+                    while not timestep.last():
+                        timestep = env.step(env.oracle_action())
+                    episode_s.append(time.perf_counter() - started)
+                    for record in env.history:
+                        action_s.append(record.report.wall_s)
+                        steps += record.report.sim_steps
+                        sim_wall += record.report.wall_s
+                    env.close()
+            rows.append({"family": family, "mode": mode, "actions": len(action_s),
+                         "median_action_s": statistics.median(action_s),
+                         "median_episode_s": statistics.median(episode_s),
+                         "steps_per_s": steps / sim_wall if sim_wall else 0.0,
+                         "vertices": len(env.cloth.vertices)})
+    return rows
+
+
+def format_speed(rows: list[dict]) -> str:
+    lines = [f"{'mode':<8}{'family':<10}{'vertices':>9}{'actions':>9}{'action s (median)':>19}"
+             f"{'episode s (median)':>20}{'steps/s':>9}"]
+    for row in rows:
+        lines.append(f"{row['mode']:<8}{row['family']:<10}{row['vertices']:>9}{row['actions']:>9}"
+                     f"{row['median_action_s']:>19.3f}{row['median_episode_s']:>20.2f}{row['steps_per_s']:>9.0f}")
+    by_mode: dict[str, dict[str, float]] = {}
+    for row in rows:
+        by_mode.setdefault(row["mode"], {})[row["family"]] = row["median_action_s"]
+    for mode, medians in by_mode.items():
+        towel = medians.get("corner")
+        if towel:
+            ratios = ", ".join(f"{f} {medians[f] / towel:.2f}x" for f in ("tshirt", "trousers") if f in medians)
+            if ratios:
+                lines.append(f"{mode}: garment action time relative to the towel corner fold: {ratios}")
+    return "\n".join(lines)
