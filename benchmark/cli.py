@@ -1,0 +1,232 @@
+"""The `bench` command: list, show, run, capacity, report, speed.
+
+Importing this module imports nothing heavy (no torch, no MuJoCo rendering, no ray): every sub-command
+imports what it needs when it runs, so `bench list` and `bench --help` stay fast.
+
+Exit codes: 0 success, 1 the run stopped early (--max-failures) or another runtime failure,
+2 bad input (message on stderr naming what was wrong and what is accepted; never a traceback).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from collections.abc import Sequence
+
+# Duplicated from tasks.families / tasks.scene on purpose: importing those would load numpy and the
+# simulator packages just to print --help. tests/test_harness.py checks that they agree.
+FAMILIES = ("corner", "triangle", "half", "tshirt", "trousers")
+SPLITS = ("seen", "unseen-instructions", "unseen-tasks")
+MODES = ("arm", "picker")
+
+
+class UsageError(ValueError):
+    """Bad command-line input: printed as `bench: error: ...`, exit code 2."""
+
+
+class Unavailable(RuntimeError):
+    """The sub-command's implementation is missing from this installation: exit code 1."""
+
+
+def _csv(text: str) -> tuple[str, ...]:
+    return tuple(part.strip() for part in text.split(",") if part.strip())
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="bench", description="langfold: language-conditioned cloth folding benchmark")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    listing = commands.add_parser("list", help="families, sub-tasks, splits (instruction counts), modes")
+    listing.add_argument("--json", action="store_true", help="machine-readable output")
+
+    show = commands.add_parser("show", help="render the oracle folding one instance into a GIF")
+    show.add_argument("--family", required=True, help=f"one of {', '.join(FAMILIES)}")
+    show.add_argument("--instance", type=int, required=True)
+    show.add_argument("--split", default="seen", help=f"one of {', '.join(SPLITS)} (default seen)")
+    show.add_argument("--mode", default="arm", help=f"one of {', '.join(MODES)} (default arm)")
+    show.add_argument("--out", required=True, help="GIF path, e.g. fold.gif")
+
+    run = commands.add_parser("run", help="evaluate a policy (resumable; results in runs/<policy>-<mode>-<hash8>)")
+    run.add_argument("--policy", required=True, help="oracle, random, an entry point, or package.module:Class")
+    run.add_argument("--checkpoint", help="checkpoint file of a learned policy")
+    run.add_argument("--families", type=_csv, default=None, help="comma-separated (default: all five)")
+    run.add_argument("--splits", type=_csv, default=None, help=f"comma-separated (default: {','.join(SPLITS)})")
+    run.add_argument("--instances", type=int, default=50, help="instances per family and split (default 50)")
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--mode", default="arm", help=f"one of {', '.join(MODES)} (default arm)")
+    run.add_argument("--instructions", help="custom instruction file (JSON Lines); evaluated as the split 'custom'")
+    run.add_argument("--workers", type=int, default=None,
+                     help="worker processes (default: CPU count); 1 runs in this process, without crash isolation")
+    run.add_argument("--executor", default="local", help="local (default) or ray")
+    run.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local one)")
+    run.add_argument("--out", default=None, help="run folder (default runs/<policy>-<mode>-<hash8>)")
+    run.add_argument("--record", type=int, default=0, metavar="K", help="GIFs of the first K episodes in <run>/videos")
+    run.add_argument("--max-failures", type=int, default=50, help="stop after this many policy failures (default 50)")
+    verbosity = run.add_mutually_exclusive_group()
+    verbosity.add_argument("--quiet", action="store_true", help="print only the final summary")
+    verbosity.add_argument("--jsonl", action="store_true", help="one JSON line per finished episode on stdout")
+
+    capacity = commands.add_parser("capacity", help="parameters, MACs/FLOPs and latency of a policy's network")
+    capacity.add_argument("--policy", required=True)
+    capacity.add_argument("--checkpoint")
+    capacity.add_argument("--threads", type=int, default=None, help="torch threads for the latency (default: torch's)")
+
+    report = commands.add_parser("report", help="paper-style tables and figures from run folders")
+    report.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
+    report.add_argument("--out", default="reports", help="output folder (default reports/)")
+
+    speed = commands.add_parser("speed", help="simulator speed per family and mode")
+    speed.add_argument("--families", type=_csv, default=FAMILIES, help="comma-separated (default: all five)")
+    speed.add_argument("--modes", type=_csv, default=MODES, help="comma-separated (default: arm,picker)")
+    speed.add_argument("--instances", type=int, default=2)
+    speed.add_argument("--repeats", type=int, default=1)
+    return parser
+
+
+def _check(values: Sequence[str], accepted: Sequence[str], what: str) -> None:
+    unknown = [v for v in values if v not in accepted]
+    if unknown or not values:
+        raise UsageError(f"unknown {what} {', '.join(map(repr, unknown)) or '(none given)'}; "
+                         f"accepted: {', '.join(accepted)}")
+
+
+def _lead_module(module: str, attribute: str):
+    """A sub-command's implementation, with a clear message if this checkout does not have it yet."""
+    import importlib
+
+    try:
+        return getattr(importlib.import_module(module), attribute)
+    except ModuleNotFoundError as error:
+        if error.name != module:
+            raise
+        raise Unavailable(f"{module} is not part of this installation: the sub-command is not available") from None
+
+
+def _list(args: argparse.Namespace) -> int:
+    from benchmark.listing import describe, format_listing
+
+    listing = describe()
+    print(json.dumps(listing, indent=2) if args.json else format_listing(listing))
+    return 0
+
+
+def _show(args: argparse.Namespace) -> int:
+    _check([args.family], FAMILIES, "family")
+    _check([args.split], SPLITS, "split")
+    _check([args.mode], MODES, "mode")
+    if args.instance < 0:
+        raise UsageError(f"--instance must be >= 0, got {args.instance}")
+    show = _lead_module("benchmark.show", "show")
+    for path in show(args.family, args.instance, args.split, args.mode, args.out):
+        print(path)
+    return 0
+
+
+def _run(args: argparse.Namespace, command: str) -> int:
+    from benchmark.runner import RunError, RunOptions, RunStopped, run
+
+    options = RunOptions(
+        policy=args.policy, checkpoint=args.checkpoint, families=args.families, splits=args.splits,
+        instances=args.instances, seed=args.seed, mode=args.mode, instructions=args.instructions,
+        workers=args.workers, executor=args.executor, ray_address=args.ray_address, out=args.out,
+        record=args.record, max_failures=args.max_failures,
+        output="quiet" if args.quiet else "jsonl" if args.jsonl else "bar", command=command)
+    try:
+        run(options)
+    except RunError as error:
+        raise UsageError(str(error)) from None
+    except RunStopped as error:
+        print(f"bench: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _capacity(args: argparse.Namespace) -> int:
+    from benchmark.runner import RunError, load_checked_policy, measure_policy_capacity
+
+    if args.threads is not None and args.threads < 1:
+        raise UsageError(f"--threads must be >= 1, got {args.threads}")
+    try:
+        policy = load_checked_policy(args.policy, args.checkpoint)
+    except RunError as error:
+        raise UsageError(str(error)) from None
+    if policy.torch_module() is None:
+        print(f"policy {args.policy!r} has no learned parameters (no torch module): nothing to measure")
+        return 0
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise UsageError("capacity needs torch: pip install 'langfold[torch]'") from None
+    from tasks.env import TaskSpec
+
+    # The probe observation: corner instance 0, seen split, picker mode (the robot is hidden from
+    # observations, so the mode does not change what the network sees).
+    capacity = measure_policy_capacity(policy, TaskSpec("corner", 0, "seen", "picker"), threads=args.threads)
+    print(json.dumps(capacity.to_dict(), indent=2))
+    return 0
+
+
+def _report(args: argparse.Namespace, command: str) -> int:
+    from pathlib import Path
+
+    from benchmark.report import SummaryError, build_reports
+
+    try:
+        written = build_reports([Path(d) for d in args.run_dirs], Path(args.out), command)
+    except (SummaryError, FileNotFoundError) as error:
+        raise UsageError(str(error)) from None
+    for path in written:
+        print(path)
+    return 0
+
+
+def _speed(args: argparse.Namespace) -> int:
+    _check(args.families, FAMILIES, "family")
+    _check(args.modes, MODES, "mode")
+    for name in ("instances", "repeats"):
+        if getattr(args, name) < 1:
+            raise UsageError(f"--{name} must be >= 1, got {getattr(args, name)}")
+    run_speed = _lead_module("benchmark.speed", "run_speed")
+    format_speed = _lead_module("benchmark.speed", "format_speed")
+    print(format_speed(run_speed(list(args.families), list(args.modes), args.instances, args.repeats)))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = shlex.join(["bench", *argv])
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as exit_:   # argparse has printed its message (exit 2) or the help (exit 0)
+        return int(exit_.code or 0)
+    try:
+        if args.command == "list":
+            return _list(args)
+        if args.command == "show":
+            return _show(args)
+        if args.command == "run":
+            return _run(args, command)
+        if args.command == "capacity":
+            return _capacity(args)
+        if args.command == "report":
+            return _report(args, command)
+        return _speed(args)
+    except UsageError as error:
+        print(f"bench {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    except Unavailable as error:
+        print(f"bench {args.command}: {error}", file=sys.stderr)
+        return 1
+    except BrokenPipeError:
+        # `bench list | head`: the reader left. Point stdout at devnull so the flush at exit is silent.
+        import os
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+    except KeyboardInterrupt:
+        print("bench: interrupted (finished episodes are kept in the run's store)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

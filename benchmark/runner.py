@@ -1,0 +1,739 @@
+"""`bench run`: evaluate one policy on families x splits x instances, resumably, on local processes or Ray.
+
+The run folder (default ``runs/<policy>-<mode>-<hash8>``, hash of the configuration) holds the SQLite
+store, ``summary.json`` and optional videos. Everything that can be wrong with the input is checked
+before the first episode. Episodes are pure functions of their task spec (benchmark.episode), so the
+results do not depend on the executor, the number of workers or the completion order; only the parent
+process writes the store.
+
+Crash handling: a worker process that dies takes its pool down with every episode in flight, and which
+of them killed it is unknown. Those episodes are retried one at a time (isolated), so a second death is
+attributed exactly: that episode is recorded as failed "worker died twice" and the run goes on.
+"""
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass, field, replace
+from datetime import datetime, timezone
+from importlib import metadata
+from pathlib import Path
+from typing import Any, TextIO
+
+from benchmark.episode import POLICY_FAILURE_KINDS, compute_reference, failed_record, reference_key, run_episode
+from benchmark.store import ConfigMismatchError, Reference, Store, config_hash
+from tasks.env import TaskSpec, plan_episode
+from tasks.families import FAMILY_IDS, SPLITS
+from tasks.instructions import Instruction, InstructionFileError, load_instruction_file
+from tasks.scene import MODES
+
+EXECUTORS = ("local", "ray")
+WORKER_DIED_TWICE = "worker died twice"
+RAY_MISSING = "--executor ray needs the optional dependency ray: pip install 'ray>=2.40' (or 'langfold[ray]')"
+
+
+class RunError(ValueError):
+    """Bad input (unknown name, missing file, ...): reported to the user, exit code 2."""
+
+
+class RunStopped(RuntimeError):
+    """The run stopped early (too many policy failures, workers that cannot start or that die computing
+    a reference); the store keeps what finished. Exit code 1."""
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    policy: str
+    checkpoint: str | None = None
+    families: tuple[str, ...] | None = None      # None: all five, or those the instruction file covers
+    splits: tuple[str, ...] | None = None        # None: all three, or "custom" with `instructions`
+    instances: int = 50
+    seed: int = 0
+    mode: str = "arm"
+    instructions: str | None = None
+    workers: int | None = None                   # None: os.cpu_count()
+    executor: str = "local"
+    ray_address: str | None = None
+    out: str | None = None
+    record: int = 0
+    max_failures: int = 50
+    output: str = "bar"                          # "bar" | "quiet" | "jsonl"
+    command: str = ""
+    runs_root: str = "runs"
+
+
+@dataclass(frozen=True)
+class Job:
+    index: int                 # position in the deterministic episode order
+    spec: TaskSpec
+    reference_key: str
+    record_path: str | None
+
+
+@dataclass(frozen=True)
+class Task:
+    """What a worker executes: an oracle reference rollout, or one episode scored against one."""
+    kind: str                  # "reference" | "episode"
+    spec: TaskSpec
+    key: str                   # reference key
+    reference: Reference | None = None
+    record_path: str | None = None
+    job_index: int = -1
+
+    @property
+    def ident(self) -> str:
+        return self.key if self.kind == "reference" else f"episode/{self.job_index}"
+
+
+@dataclass
+class Prepared:
+    options: RunOptions
+    config: dict
+    config_hash: str
+    versions: dict[str, str]
+    run_dir: Path
+    policy: Any
+    custom: tuple[Instruction, ...] | None
+    jobs: list[Job] = field(default_factory=list)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Validation and configuration
+# ---------------------------------------------------------------------------------------------------
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def code_version() -> str:
+    """langfold's version plus a hash of the code that determines episode results (simulator, tasks,
+    policies, scoring), so that a folder is never resumed with different code."""
+    import benchmark
+    import policies
+    import tasks
+
+    files = [p for pkg in (tasks, policies) for p in sorted(Path(pkg.__path__[0]).rglob("*.py"))]
+    files += [Path(benchmark.__path__[0]) / name for name in ("episode.py", "store.py")]
+    digest = hashlib.sha256()
+    for path in files:
+        digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return f"{_version('langfold')}+src.{digest.hexdigest()[:12]}"
+
+
+def _version(package: str) -> str | None:
+    try:
+        return metadata.version(package)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def package_versions() -> dict[str, str]:
+    """Versions for the run table, read from package metadata (importing torch would cost seconds)."""
+    versions = {"python": sys.version.split()[0]}
+    for package in ("langfold", "mujoco", "dm_control", "numpy", "torch"):
+        if (found := _version(package)) is not None:
+            versions[package] = found
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
+                                text=True, timeout=10, check=True).stdout.strip()
+        versions["git_commit"] = commit
+    except (OSError, subprocess.SubprocessError):
+        pass   # not a git checkout (an installed wheel): the source hash in the config still identifies it
+    return versions
+
+
+def _check_names(given: tuple[str, ...], accepted: tuple[str, ...], what: str) -> tuple[str, ...]:
+    unknown = [name for name in given if name not in accepted]
+    if unknown or not given:
+        raise RunError(f"unknown {what} {', '.join(map(repr, unknown)) or '(none given)'}; "
+                       f"accepted: {', '.join(accepted)}")
+    # Canonical order, duplicates dropped: "half,corner" and "corner,half" are the same run.
+    return tuple(name for name in accepted if name in given)
+
+
+def _check_numbers(options: RunOptions) -> None:
+    for name, value, low in (("instances", options.instances, 1), ("seed", options.seed, 0),
+                             ("record", options.record, 0), ("max-failures", options.max_failures, 0)):
+        if value < low:
+            raise RunError(f"--{name} must be >= {low}, got {value}")
+    if options.workers is not None and options.workers < 1:
+        raise RunError(f"--workers must be >= 1, got {options.workers}")
+    if options.mode not in MODES:
+        raise RunError(f"unknown mode {options.mode!r}; accepted: {', '.join(MODES)}")
+    if options.executor not in EXECUTORS:
+        raise RunError(f"unknown executor {options.executor!r}; accepted: {', '.join(EXECUTORS)}")
+    if options.executor == "ray" and importlib.util.find_spec("ray") is None:
+        raise RunError(RAY_MISSING)
+
+
+def load_checked_policy(name: str, checkpoint: str | None):
+    """load_policy, with every failure turned into a RunError that names the policy and the file."""
+    from policies.registry import PolicyLoadError, load_policy
+
+    if checkpoint is not None and not Path(checkpoint).is_file():
+        raise RunError(f"checkpoint {checkpoint!r} not found (policy {name!r})")
+    try:
+        return load_policy(name, checkpoint)
+    except PolicyLoadError as error:
+        raise RunError(str(error)) from None
+    except Exception as error:  # noqa: BLE001 - a corrupt checkpoint can raise anything from its loader
+        raise RunError(f"cannot load policy {name!r} from checkpoint {checkpoint!r}: "
+                       f"{type(error).__name__}: {error}") from None
+
+
+def prepare(options: RunOptions) -> Prepared:
+    """Checks everything, loads the policy once, builds the configuration and the episode list."""
+    _check_numbers(options)
+    families = _check_names(FAMILY_IDS if options.families is None else tuple(options.families), FAMILY_IDS, "family")
+    custom = None
+    if options.instructions is not None:
+        if options.splits is not None:
+            raise RunError("--splits and --instructions exclude each other: a custom instruction file "
+                           "is evaluated as its own split, 'custom'")
+        try:
+            custom = load_instruction_file(options.instructions)
+        except InstructionFileError as error:
+            raise RunError(f"malformed instruction file: {error}") from None
+        covered = {i.family for i in custom}
+        if options.families is None:
+            families = tuple(f for f in FAMILY_IDS if f in covered)
+        if missing := [f for f in families if f not in covered]:
+            raise RunError(f"instruction file {options.instructions} has no instruction for famil"
+                           f"{'y' if len(missing) == 1 else 'ies'} {', '.join(missing)}; it covers: "
+                           f"{', '.join(f for f in FAMILY_IDS if f in covered)} (choose with --families)")
+        splits: tuple[str, ...] = ("custom",)
+    else:
+        splits = _check_names(SPLITS if options.splits is None else tuple(options.splits), SPLITS, "split")
+    policy = load_checked_policy(options.policy, options.checkpoint)
+
+    def file_entry(path: str | None) -> dict | None:
+        return None if path is None else {"path": str(Path(path).resolve()), "sha256": _sha256(Path(path))}
+
+    config = {
+        "policy": options.policy, "checkpoint": file_entry(options.checkpoint),
+        "families": list(families), "splits": list(splits), "instances": options.instances,
+        "seed": options.seed, "mode": options.mode, "instructions": file_entry(options.instructions),
+        "code_version": code_version(),
+        "simulator": {p: _version(p) for p in ("mujoco", "dm_control", "numpy")},
+    }
+    digest = config_hash(config)
+    safe_name = "".join(c if c.isalnum() or c in "-_." else "_" for c in options.policy)
+    run_dir = Path(options.out) if options.out else Path(options.runs_root) / f"{safe_name}-{options.mode}-{digest[:8]}"
+    prepared = Prepared(options, config, digest, package_versions(), run_dir, policy, custom)
+    prepared.jobs = _episode_jobs(prepared, families, splits)
+    return prepared
+
+
+def _episode_jobs(prepared: Prepared, families: tuple[str, ...], splits: tuple[str, ...]) -> list[Job]:
+    options, jobs = prepared.options, []
+    for family in families:
+        for split in splits:
+            for instance in range(options.instances):
+                spec = TaskSpec(family, instance, split, options.mode, options.seed)
+                index = len(jobs)
+                video = None
+                if index < options.record:
+                    video = str(prepared.run_dir / "videos" / f"{family}-{split}-{instance:03d}-seed{options.seed}.gif")
+                jobs.append(Job(index, spec, reference_key(spec, plan_episode(spec, prepared.custom)), video))
+    return jobs
+
+
+def episode_key(spec: TaskSpec) -> tuple[str, str, int, int]:
+    return spec.family, spec.split, int(spec.instance), int(spec.seed)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Workers: one policy per process, loaded once
+# ---------------------------------------------------------------------------------------------------
+# Per-process worker state. A module global is the only way a ProcessPoolExecutor initializer can hand
+# objects to later tasks in the same process; it holds the loaded policy, never random state.
+_WORKER: dict[str, Any] = {}
+
+
+def _pin_threads() -> None:
+    """One intra-op thread per worker: parallelism comes from the workers, and a fixed thread count keeps
+    float reductions (hence results) identical whatever the number of workers."""
+    for variable in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[variable] = "1"
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+
+
+def _init_worker(policy_name: str, checkpoint: str | None, custom: tuple[Instruction, ...] | None) -> None:
+    _pin_threads()
+    _WORKER.clear()
+    _WORKER["key"] = (policy_name, checkpoint, custom)
+    _WORKER["custom"] = custom
+    try:
+        from policies.registry import load_policy
+        _WORKER["policy"] = load_policy(policy_name, checkpoint)
+    except Exception as error:  # noqa: BLE001 - reported by the first task (an initializer error would
+        _WORKER["error"] = f"{type(error).__name__}: {error}"   # break the pool and look like a crash)
+
+
+def execute_task(task: Task, policy: Any = None, custom: tuple[Instruction, ...] | None = None) -> Any:
+    """Runs one task, with the given policy or the worker's own."""
+    if task.kind == "reference":
+        return compute_reference(task.spec)
+    if policy is None:
+        if "error" in _WORKER:
+            raise RuntimeError(f"the worker could not load the policy: {_WORKER['error']}")
+        policy, custom = _WORKER["policy"], _WORKER["custom"]
+    return run_episode(task.spec, policy, task.reference, custom, task.record_path)
+
+
+def _worker_error() -> str | None:
+    return _WORKER.get("error")
+
+
+def _ray_execute(task: Task, policy_name: str, checkpoint: str | None, custom: tuple[Instruction, ...] | None) -> Any:
+    # Ray reuses worker processes: load the policy on a process's first task only.
+    if _WORKER.get("key") != (policy_name, checkpoint, custom):
+        _init_worker(policy_name, checkpoint, custom)
+    return execute_task(task)
+
+
+class WorkerDied(Exception):
+    """Outcome of a task whose worker process died while the task was in flight."""
+
+
+# ---------------------------------------------------------------------------------------------------
+# Executors: submit tasks, collect (task, outcome) pairs
+# ---------------------------------------------------------------------------------------------------
+class InProcessExecutor:
+    """`--workers 1`: runs tasks in this process (no crash isolation, easiest to debug)."""
+    capacity = 1
+
+    def __init__(self, policy: Any, custom: tuple[Instruction, ...] | None):
+        _pin_threads()
+        self._policy, self._custom, self._queue = policy, custom, deque()
+
+    def submit(self, task: Task) -> None:
+        self._queue.append(task)
+
+    def in_flight(self) -> int:
+        return len(self._queue)
+
+    def next_done(self) -> list[tuple[Task, Any]]:
+        task = self._queue.popleft()
+        return [(task, execute_task(task, self._policy, self._custom))]
+
+    def close(self) -> None:
+        self._queue.clear()
+
+
+class ProcessExecutor:
+    """`--workers N`: N spawned processes; a dead worker breaks the pool, which is then replaced."""
+
+    def __init__(self, workers: int, policy_name: str, checkpoint: str | None, custom: tuple[Instruction, ...] | None):
+        self.capacity = workers
+        self._initargs = (policy_name, checkpoint, custom)
+        self._futures: dict[Any, Task] = {}
+        self._pool = self._new_pool()
+        self._check_startup()
+
+    def _check_startup(self) -> None:
+        """One worker must start and load the policy, or every task would look like a crash of its own."""
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            error = self._pool.submit(_worker_error).result()
+        except BrokenProcessPool:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            raise RunStopped("worker processes die on start-up (see their output above); "
+                               "try --workers 1 to run in this process") from None
+        if error is not None:
+            self.close()
+            raise RunStopped(f"the worker could not load the policy: {error}")
+
+    def _new_pool(self):
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+        # spawn, not fork: MuJoCo's GL contexts and threads do not survive a fork.
+        return ProcessPoolExecutor(self.capacity, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_init_worker, initargs=self._initargs)
+
+    def submit(self, task: Task) -> None:
+        self._futures[self._pool.submit(execute_task, task)] = task
+
+    def in_flight(self) -> int:
+        return len(self._futures)
+
+    def next_done(self) -> list[tuple[Task, Any]]:
+        from concurrent.futures import FIRST_COMPLETED, wait
+        from concurrent.futures.process import BrokenProcessPool
+
+        done, _ = wait(self._futures, return_when=FIRST_COMPLETED)
+        future = next(iter(done))
+        task = self._futures.pop(future)
+        try:
+            return [(task, future.result())]
+        except BrokenProcessPool:
+            # Every unfinished task of the broken pool fails the same way; the culprit is one of them.
+            outcomes: list[tuple[Task, Any]] = [(task, WorkerDied())]
+            for other, other_task in self._futures.items():
+                finished = other.done() and not other.cancelled() and other.exception() is None
+                outcomes.append((other_task, other.result() if finished else WorkerDied()))
+            self._futures.clear()
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = self._new_pool()
+            return outcomes
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+class RayExecutor:
+    """`--executor ray`: the same tasks as Ray tasks (ray is optional and imported only here)."""
+
+    def __init__(self, address: str | None, workers: int | None, policy_name: str, checkpoint: str | None,
+                 custom: tuple[Instruction, ...] | None):
+        try:
+            import ray
+        except ImportError:
+            raise RunError(RAY_MISSING) from None
+        self._ray = ray
+        # Local workers must import what the driver imports (e.g. a policy given as package.module:Class).
+        path = os.pathsep.join(p for p in sys.path if p and Path(p).is_dir())
+        ray.init(address=address, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True,
+                 runtime_env={"env_vars": {"PYTHONPATH": path, "OMP_NUM_THREADS": "1"}})
+        self.capacity = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
+        # max_retries=0: retries are ours (once, then "worker died twice"), as with local processes.
+        self._remote = ray.remote(max_retries=0, num_cpus=1)(_ray_execute)
+        self._args = (policy_name, checkpoint, custom)
+        self._refs: dict[Any, Task] = {}
+
+    def submit(self, task: Task) -> None:
+        self._refs[self._remote.remote(task, *self._args)] = task
+
+    def in_flight(self) -> int:
+        return len(self._refs)
+
+    def next_done(self) -> list[tuple[Task, Any]]:
+        from ray.exceptions import RayTaskError, WorkerCrashedError
+
+        ready, _ = self._ray.wait(list(self._refs), num_returns=1)
+        task = self._refs.pop(ready[0])
+        try:
+            return [(task, self._ray.get(ready[0]))]
+        except WorkerCrashedError:
+            return [(task, WorkerDied())]
+        except RayTaskError as error:   # an exception inside the task (a harness bug, or no policy there)
+            raise RunStopped(f"{task.ident} failed on a Ray worker: {error}") from None
+
+    def close(self) -> None:
+        for ref in self._refs:
+            self._ray.cancel(ref, force=True)
+        self._refs.clear()
+        self._ray.shutdown()
+
+
+def make_executor(prepared: Prepared):
+    options = prepared.options
+    if options.executor == "ray":
+        return RayExecutor(options.ray_address, options.workers, options.policy, options.checkpoint, prepared.custom)
+    workers = options.workers or os.cpu_count() or 1
+    if workers == 1:
+        return InProcessExecutor(prepared.policy, prepared.custom)
+    return ProcessExecutor(workers, options.policy, options.checkpoint, prepared.custom)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Scheduling: references first, episodes as their reference lands, isolated retries after a crash
+# ---------------------------------------------------------------------------------------------------
+class _Progress:
+    """tqdm bar on stderr (episodes done, successes so far, ETA) and/or JSON lines on stdout."""
+
+    def __init__(self, output: str, total: int, done: int, successes: int, stdout: TextIO, stderr: TextIO):
+        from tqdm import tqdm
+
+        self._jsonl = output == "jsonl"
+        self._stdout = stdout
+        self._successes, self._finished = successes, done
+        self._bar = tqdm(total=total, initial=done, desc="episodes", unit="ep", file=stderr,
+                         disable=output == "quiet", dynamic_ncols=True)
+        self._bar.set_postfix_str(self._postfix())
+
+    def _postfix(self) -> str:
+        return f"success {self._successes}/{self._finished}"
+
+    def episode(self, record: dict) -> None:
+        self._finished += 1
+        self._successes += bool(record["success"])
+        if self._jsonl:
+            self._stdout.write(json.dumps(record, allow_nan=False) + "\n")
+            self._stdout.flush()
+        self._bar.set_postfix_str(self._postfix(), refresh=False)
+        self._bar.update(1)
+
+    def close(self) -> None:
+        self._bar.close()
+
+
+@dataclass
+class _Tally:
+    episodes: int = 0          # episodes finished (and stored) by this invocation
+    actions: int = 0           # moves executed in them, by either actor
+    policy_failures: int = 0
+
+
+class Scheduler:
+    """Feeds tasks to an executor and stores what comes back. References are computed first (each once);
+    an episode becomes ready when its reference lands. After a worker death the suspects run one at a
+    time, and nothing else runs beside them, until they are cleared or recorded as failed."""
+
+    def __init__(self, prepared: Prepared, store: Store, executor, progress: _Progress):
+        self.prepared, self.store, self.executor, self.progress = prepared, store, executor, progress
+        self.tally = _Tally()
+        self.references: dict[str, Reference] = {}
+        self.waiting: dict[str, list[Job]] = {}
+        self.ready: deque[Task] = deque()
+        self.suspects: deque[Task] = deque()
+        self.deaths: dict[str, int] = {}
+        self.isolated: str | None = None      # ident of the task running alone, if any
+        self.stop_message: str | None = None
+
+    def run(self, jobs: list[Job]) -> None:
+        for job in jobs:
+            if job.reference_key in self.references:
+                self.ready.append(self._episode_task(job))
+                continue
+            if job.reference_key not in self.waiting:
+                stored = self.store.get_reference(job.reference_key)
+                if stored is not None:
+                    self.references[job.reference_key] = stored
+                    self.ready.append(self._episode_task(job))
+                    continue
+                self.waiting[job.reference_key] = []
+                self.ready.append(Task("reference", job.spec, job.reference_key))
+            self.waiting[job.reference_key].append(job)
+        # Once stopping, only what is already in flight is collected (and stored).
+        while (self.stop_message is None and (self.ready or self.suspects)) or self.executor.in_flight():
+            self._submit()
+            for task, outcome in self.executor.next_done():
+                self._handle(task, outcome)
+
+    def _episode_task(self, job: Job) -> Task:
+        return Task("episode", job.spec, job.reference_key, self.references[job.reference_key],
+                    job.record_path, job.index)
+
+    def _submit(self) -> None:
+        if self.isolated is not None:
+            return
+        if self.suspects:
+            # Suspects of a crash run alone, so that a second death has exactly one possible culprit.
+            if not self.executor.in_flight():
+                task = self.suspects.popleft()
+                self.isolated = task.ident
+                self.executor.submit(task)
+            return
+        while self.ready and self.stop_message is None and self.executor.in_flight() < self.executor.capacity:
+            self.executor.submit(self.ready.popleft())
+
+    def _handle(self, task: Task, outcome: Any) -> None:
+        if self.isolated == task.ident:
+            self.isolated = None
+        if isinstance(outcome, WorkerDied):
+            self.deaths[task.ident] = self.deaths.get(task.ident, 0) + 1
+            if self.deaths[task.ident] < 2:
+                self.suspects.append(task)
+                return
+            if task.kind == "reference":
+                # The oracle's rollout never calls the policy: this is the machine (memory?), not a result.
+                raise RunStopped(f"the worker computing the oracle reference {task.key} died twice; "
+                                   f"stopping (finished episodes are kept in {self.store.path})")
+            record = failed_record(task.spec, task.reference, self.prepared.custom, "worker",
+                                   f"{WORKER_DIED_TWICE} while running this episode", WORKER_DIED_TWICE)
+            self._episode_done(record, kind="worker")
+            return
+        if task.kind == "reference":
+            self._reference_done(task, outcome)
+        else:
+            self._episode_done(outcome, outcome["failure_kind"])
+
+    def _reference_done(self, task: Task, reference: Reference) -> None:
+        self.store.put_reference(task.key, reference)
+        self.references[task.key] = reference
+        # Unlocked episodes go first: results land early, and in-process runs interleave ref/episode.
+        self.ready.extendleft(self._episode_task(job) for job in reversed(self.waiting.pop(task.key)))
+
+    def _episode_done(self, record: dict, kind: str | None) -> None:
+        particles = record.pop("final_particles")
+        self.store.put_episode(record, particles)
+        self.tally.episodes += 1
+        self.tally.actions += int(record["moves_done"])
+        self.progress.episode(record)
+        if kind in POLICY_FAILURE_KINDS:
+            self.tally.policy_failures += 1
+            if self.tally.policy_failures > self.prepared.options.max_failures and self.stop_message is None:
+                self.stop_message = (
+                    f"stopping: {self.tally.policy_failures} policy/action failures in this run exceed "
+                    f"--max-failures {self.prepared.options.max_failures} (last: {record['failure_reason']}); "
+                    f"finished episodes are kept in {self.store.path}")
+                self.ready.clear()
+                self.suspects.clear()
+
+
+# ---------------------------------------------------------------------------------------------------
+# The run, its summary and the printed table
+# ---------------------------------------------------------------------------------------------------
+@dataclass
+class RunResult:
+    run_dir: Path
+    computed: int              # episodes computed by this invocation
+    total: int                 # episodes of the configuration
+    summary_path: Path | None
+    summary: dict | None
+
+
+def run(options: RunOptions, stdout: TextIO | None = None, stderr: TextIO | None = None) -> RunResult:
+    """Runs (or resumes) the evaluation; RunError for bad input, RunStopped past --max-failures."""
+    # Resolved per call, not as defaults: pytest and callers swap sys.stdout after import.
+    stdout, stderr = stdout or sys.stdout, stderr or sys.stderr
+    prepared = prepare(options)
+    try:
+        store = Store(prepared.run_dir, prepared.config, prepared.versions)
+    except ConfigMismatchError as error:
+        raise RunError(str(error)) from None
+    with store:
+        finished = store.finished_keys()
+        pending = [job for job in prepared.jobs if episode_key(job.spec) not in finished]
+        successes = sum(bool(r["success"]) for r in store.records())
+        started_utc = datetime.now(timezone.utc).isoformat(timespec="seconds")
+        started = time.perf_counter()
+        progress = _Progress(options.output, len(prepared.jobs), len(prepared.jobs) - len(pending), successes,
+                             stdout, stderr)
+        scheduler = None
+        try:
+            if pending:
+                executor = make_executor(prepared)
+                try:
+                    scheduler = Scheduler(prepared, store, executor, progress)
+                    scheduler.run(pending)
+                finally:
+                    executor.close()
+        finally:
+            progress.close()
+            if scheduler is not None and scheduler.tally.episodes:   # also after a crash or Ctrl-C
+                store.add_invocation(started_utc, time.perf_counter() - started, scheduler.tally.episodes,
+                                     scheduler.tally.actions, options.executor, scheduler.executor.capacity)
+        computed = scheduler.tally.episodes if scheduler else 0
+        records = list(store.records())
+        if scheduler is not None and scheduler.stop_message:
+            if len(records) < len(prepared.jobs):   # no summary of a partial run: it could pass for a full one
+                raise RunStopped(scheduler.stop_message)
+            stderr.write(scheduler.stop_message.replace("stopping: ", "warning: ") + "\n")
+        summary, summary_path = _write_summary(prepared, records, store.invocations(), stderr)
+    out = stderr if options.output == "jsonl" else stdout   # stdout carries only JSON lines with --jsonl
+    out.write(format_results(prepared, records, summary, computed, summary_path) + "\n")
+    out.flush()
+    return RunResult(prepared.run_dir, computed, len(prepared.jobs), summary_path, summary)
+
+
+def throughput(invocations: list[dict]) -> dict[str, float]:
+    """Over every invocation that computed episodes (a resumed run adds up its parts)."""
+    wall = sum(i["wall_s"] for i in invocations)
+    minutes = wall / 60.0
+    return {"episodes_per_min": sum(i["episodes"] for i in invocations) / minutes if minutes else 0.0,
+            "actions_per_min": sum(i["actions"] for i in invocations) / minutes if minutes else 0.0,
+            "wall_s": wall}
+
+
+def scored(records: list[dict]) -> list[dict]:
+    """What the summary counts: episodes whose plan gives the policy at least one move (an episode the
+    oracle executes alone says nothing about the policy). Failed ones stay in, as non-successes; they are
+    counted by failure category (the full reason of each is in the store)."""
+    return [{"family": r["family"], "split": r["split"], "success": r["success"], "iou_success": r["iou_success"],
+             "final_error_m": r["final_error_m"], "failure_reason": r["failure_category"]}
+            for r in records if r["policy_moves_planned"] > 0]
+
+
+def _capacity(prepared: Prepared, stderr: TextIO) -> dict | None:
+    """Capacity of a torch policy, measured on a real first observation of this run."""
+    module = prepared.policy.torch_module()
+    if module is None:
+        return None
+    try:
+        return measure_policy_capacity(prepared.policy, prepared.jobs[0].spec, prepared.custom).to_dict()
+    except ImportError as error:
+        stderr.write(f"capacity not measured: {error}\n")
+        return None
+
+
+def measure_policy_capacity(policy: Any, spec: TaskSpec, custom: tuple[Instruction, ...] | None = None,
+                            threads: int | None = None):
+    """benchmark.capacity on one `policy.act` call, on the observation after reset of `spec`, captioned
+    with the instruction of the first move the policy would execute."""
+    from benchmark.capacity import measure_capacity
+    from tasks.env import FoldingEnv
+
+    env = FoldingEnv(spec, custom_instructions=custom)
+    try:
+        observation = env.reset().observation
+        instruction = next((p.instruction for p in env.plan if p.actor == "policy"), observation.instruction)
+        observation = replace(observation, instruction=instruction)
+        privileged_env = env if policy.privileged else None
+        return measure_capacity(policy.torch_module(), lambda: policy.act(observation, privileged_env),
+                                threads=threads)
+    finally:
+        env.close()
+
+
+def _write_summary(prepared: Prepared, records: list[dict], invocations: list[dict],
+                   stderr: TextIO) -> tuple[dict | None, Path | None]:
+    from benchmark import report
+
+    if any(split not in report.SPLITS for split in prepared.config["splits"]):
+        stderr.write(f"summary.json not written: its schema (benchmark.report) accepts only the splits "
+                     f"{', '.join(report.SPLITS)}, not {', '.join(prepared.config['splits'])}\n")
+        return None, None
+    policy = prepared.policy
+    summary = {
+        "schema": report.SCHEMA_VERSION, "policy": prepared.options.policy,
+        "checkpoint": prepared.options.checkpoint, "demos": getattr(policy, "demos", None),
+        "mode": prepared.options.mode, "config_hash": prepared.config_hash, "versions": prepared.versions,
+        "command": prepared.options.command, "rows": report.summary_rows(scored(records)),
+        "capacity": _capacity(prepared, stderr), "throughput": throughput(invocations),
+    }
+    for optional in ("text_encoder", "image_size"):
+        if getattr(policy, optional, None) is not None:
+            summary[optional] = getattr(policy, optional)
+    return summary, report.write_summary(prepared.run_dir, summary)
+
+
+def format_results(prepared: Prepared, records: list[dict], summary: dict | None, computed: int,
+                   summary_path: Path | None) -> str:
+    lines = [f"run {prepared.run_dir}: {len(records)}/{len(prepared.jobs)} episodes, {computed} computed now"]
+    if summary is not None:
+        header = (f"{'family':<10}{'split':<21}{'episodes':>8}{'success':>9}  {'95% CI':<15}{'IoU>0.9':>8}"
+                  f"{'error m':>9}{'failed':>7}")
+        lines += [header, "-" * len(header)]
+        for row in summary["rows"]:
+            low, high = row["ci95"]
+            error = "—" if row["mean_error_m"] is None else f"{row['mean_error_m']:.4f}"
+            lines.append(f"{row['family']:<10}{row['split']:<21}{row['episodes']:>8}{100 * row['success_rate']:>8.1f}%  "
+                         f"[{100 * low:5.1f},{100 * high:5.1f}]  {100 * row['iou_success_rate']:>7.1f}%{error:>9}"
+                         f"{row['failed_episodes']:>7}")
+            for reason, count in sorted(row["failure_reasons"].items()):
+                lines.append(f"{'':<31}failed: {count} x {reason}")
+        rate = summary["throughput"]
+        lines.append(f"throughput: {rate['episodes_per_min']:.2f} episodes/min, {rate['actions_per_min']:.2f} "
+                     f"actions/min, wall {rate['wall_s']:.1f} s")
+    else:
+        for family in prepared.config["families"]:   # a custom split: counts only, no schema row
+            cell = [r for r in scored(records) if r["family"] == family]
+            lines.append(f"{family} / custom: {len(cell)} episodes, {sum(r['success'] for r in cell)} successes, "
+                         f"{sum(r['iou_success'] for r in cell)} IoU successes, "
+                         f"{sum(r['failure_reason'] is not None for r in cell)} failed")
+    if summary_path is not None:
+        lines.append(f"summary: {summary_path}")
+    return "\n".join(lines)

@@ -1,0 +1,347 @@
+"""The evaluation harness end to end: `bench run` / `bench report` through `benchmark.cli.main`.
+
+Kept small on purpose (picker mode, family corner, one split, 1-2 instances): every episode is a real
+simulation of a few seconds. The policies below are deliberately broken and are loaded by import path
+(`tests.test_harness:NaNPolicy`), also inside spawned worker processes and Ray workers.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmark.cli import main
+from benchmark.episode import policy_seed, without_wall_times
+from benchmark.store import STORE_FILENAME
+from policies.base import Policy, PolicyOutput
+from policies.random_policy import RandomPolicy
+from tasks.env import TaskSpec
+from tasks.metrics import SUCCESS_ERROR_M
+from tasks.primitive import PickPlace
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL = ["--families", "corner", "--splits", "seen", "--mode", "picker", "--seed", "0"]
+
+
+# ---------------------------------------------------------------------------------------------------
+# Broken policies
+# ---------------------------------------------------------------------------------------------------
+class NaNPolicy(Policy):
+    """A learned policy whose network diverged: a torch layer with NaN weights (plain NaN without torch).
+    Having a torch module, it also exercises the capacity measurement of `bench run` and `bench capacity`."""
+    name = "nan"
+
+    def __init__(self) -> None:
+        try:
+            import torch
+        except ImportError:
+            self._net = None
+            return
+        self._net = torch.nn.Linear(4, 6)          # 30 parameters, 2 * 4 * 6 = 48 FLOPs per action
+        with torch.no_grad():
+            self._net.weight.fill_(float("nan"))
+            self._net.bias.zero_()
+
+    def torch_module(self):
+        return self._net
+
+    def act(self, observation, env=None) -> PolicyOutput:
+        if self._net is None:
+            values = np.full(6, np.nan)
+        else:
+            import torch
+            depth = torch.as_tensor(observation.depth, dtype=torch.float32)
+            features = torch.stack([depth.mean(), depth.std(), depth.min(), depth.max()])[None]
+            with torch.inference_mode():
+                values = self._net(features)[0].double().numpy()
+        return PolicyOutput(PickPlace(values[:3], values[3:]))
+
+
+class RaisingPolicy(Policy):
+    name = "raising"
+
+    def act(self, observation, env=None) -> PolicyOutput:
+        raise RuntimeError("the network exploded")
+
+
+class OffTablePolicy(Policy):
+    """Picks beyond the workspace edge (|x| <= 0.36 m): the environment refuses the action."""
+    name = "off-table"
+
+    def act(self, observation, env=None) -> PolicyOutput:
+        return PolicyOutput(PickPlace(np.array([0.5, 0.0, 0.0]), np.zeros(3)))
+
+
+class DyingPolicy(RandomPolicy):
+    """Kills its worker process (as a segfaulting extension would) in episodes that start with the top-left
+    corner (corner instance 0, not 1); elsewhere it is the random policy."""
+    name = "dying"
+
+    def act(self, observation, env=None) -> PolicyOutput:
+        if observation.step == 0 and observation.subtask == "top_left":
+            os._exit(3)
+        return super().act(observation, env)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Helpers
+# ---------------------------------------------------------------------------------------------------
+def bench(*args: str) -> int:
+    return main([str(a) for a in args])
+
+
+def stored(run_dir: Path) -> dict[tuple, tuple[dict, bytes]]:
+    """Every stored episode: key -> (record, particle blob), read straight from the SQLite file."""
+    with sqlite3.connect(run_dir / STORE_FILENAME) as db:
+        rows = db.execute("SELECT family, split, instance, seed, record_json, particles FROM episodes").fetchall()
+    return {tuple(row[:4]): (json.loads(row[4]), row[5]) for row in rows}
+
+
+def comparable(run_dir: Path) -> dict[tuple, tuple[dict, bytes]]:
+    return {key: (without_wall_times(record), blob) for key, (record, blob) in stored(run_dir).items()}
+
+
+def summary(run_dir: Path) -> dict:
+    return json.loads((run_dir / "summary.json").read_text())
+
+
+def jsonl_records(text: str) -> list[dict]:
+    return [json.loads(line) for line in text.splitlines() if line.strip()]
+
+
+@pytest.fixture(scope="module")
+def oracle_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("oracle") / "run"
+    assert bench("run", "--policy", "oracle", *SMALL, "--instances", 1, "--workers", 1, "--quiet",
+                 "--record", 1, "--out", out) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def random_run(tmp_path_factory) -> Path:
+    """The baseline that other executors, worker counts and a killed-and-resumed run must reproduce."""
+    out = tmp_path_factory.mktemp("random") / "run"
+    assert bench("run", "--policy", "random", *SMALL, "--instances", 2, "--workers", 1, "--quiet", "--out", out) == 0
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# End to end
+# ---------------------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_oracle_scores_100_percent(oracle_run: Path) -> None:
+    (record, _), = stored(oracle_run).values()
+    assert record["policy_acted"] and record["policy_steps"] == record["policy_moves_planned"] > 0
+    assert record["failure_reason"] is None and record["final_error_m"] < SUCCESS_ERROR_M
+    assert record["success"] and record["iou_success"] and record["final_iou"] > 0.9
+    assert len(record["actions"]) == record["moves_planned"] == len(record["step_errors_m"])
+    assert record["instructions"] == [a["instruction"] for a in record["actions"] if a["actor"] == "policy"]
+    assert record["policy_seed"] == policy_seed(TaskSpec("corner", 0, "seen", "picker", 0))
+    row, = summary(oracle_run)["rows"]
+    assert (row["family"], row["split"], row["episodes"], row["successes"]) == ("corner", "seen", 1, 1)
+    gif, = (oracle_run / "videos").glob("*.gif")
+    from PIL import Image
+    assert Image.open(gif).n_frames == record["moves_planned"] + 1   # after reset and after every move
+
+
+@pytest.mark.slow
+def test_random_scores_below_half(random_run: Path) -> None:
+    row, = summary(random_run)["rows"]
+    assert row["episodes"] == 2 and row["success_rate"] < 0.5
+    assert summary(random_run)["throughput"]["actions_per_min"] > 0
+
+
+@pytest.mark.slow
+def test_report_builds_files(oracle_run: Path, tmp_path: Path, capsys) -> None:
+    assert bench("report", oracle_run, "--out", tmp_path / "reports") == 0
+    names = {p.name for p in (tmp_path / "reports").iterdir()}
+    assert {"README.md", "table1.md", "table2.md", "table3.md", "table2.tex"} <= names
+    assert "oracle" in (tmp_path / "reports" / "table2.md").read_text()
+
+
+# ---------------------------------------------------------------------------------------------------
+# Resume, crash safety, configuration guard
+# ---------------------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_rerun_recomputes_nothing(oracle_run: Path, capsys) -> None:
+    before = stored(oracle_run)
+    capsys.readouterr()
+    assert bench("run", "--policy", "oracle", *SMALL, "--instances", 1, "--workers", 1, "--jsonl",
+                 "--out", oracle_run) == 0
+    assert jsonl_records(capsys.readouterr().out) == []     # one line per episode computed: none
+    assert stored(oracle_run) == before
+    with sqlite3.connect(oracle_run / STORE_FILENAME) as db:
+        assert db.execute("SELECT SUM(episodes) FROM invocations").fetchone()[0] == 1
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_gives_every_episode_once(random_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    command = [sys.executable, "-m", "benchmark.cli", "run", "--policy", "random", *SMALL, "--instances", "2",
+               "--workers", "1", "--quiet", "--out", str(out)]
+    process = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and process.poll() is None:
+            try:
+                with sqlite3.connect(out / STORE_FILENAME, timeout=1) as db:
+                    if db.execute("SELECT COUNT(*) FROM episodes").fetchone()[0] >= 1:
+                        break
+            except sqlite3.OperationalError:   # the file or table does not exist yet
+                pass
+            time.sleep(0.1)
+        assert process.poll() is None, f"the run ended before it could be killed: {process.stderr.read()!r}"
+        process.send_signal(signal.SIGKILL)
+        process.wait(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert len(stored(out)) == 1
+    assert bench("run", "--policy", "random", *SMALL, "--instances", 2, "--workers", 1, "--quiet", "--out", out) == 0
+    assert comparable(out) == comparable(random_run)
+
+
+def test_different_config_is_refused(oracle_run: Path, capsys) -> None:
+    assert bench("run", "--policy", "oracle", *SMALL, "--instances", 1, "--seed", 7, "--out", oracle_run) == 2
+    error = capsys.readouterr().err
+    assert "seed: 0 -> 7" in error and "different configuration" in error
+
+
+# ---------------------------------------------------------------------------------------------------
+# Executors
+# ---------------------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_two_workers_give_the_same_records(random_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    assert bench("run", "--policy", "random", *SMALL, "--instances", 2, "--workers", 2, "--quiet", "--out", out) == 0
+    assert comparable(out) == comparable(random_run)
+
+
+@pytest.mark.slow
+def test_ray_gives_the_same_records(random_run: Path, tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    out = tmp_path / "run"
+    assert bench("run", "--policy", "random", *SMALL, "--instances", 2, "--workers", 2, "--executor", "ray",
+                 "--quiet", "--out", out) == 0
+    assert comparable(out) == comparable(random_run)
+
+
+@pytest.mark.slow
+def test_dead_worker_is_replaced_retried_once_and_recorded(random_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    assert bench("run", "--policy", "tests.test_harness:DyingPolicy", *SMALL, "--instances", 2, "--workers", 2,
+                 "--quiet", "--out", out) == 0
+    records = comparable(out)
+    killer, _ = records[("corner", "seen", 0, 0)]
+    assert killer["failure_category"] == "worker died twice" and killer["failure_kind"] == "worker"
+    assert not killer["success"] and killer["moves_done"] == 0
+    # The other episode, possibly in flight when the pool broke, is retried and matches an undisturbed run.
+    assert records[("corner", "seen", 1, 0)] == comparable(random_run)[("corner", "seen", 1, 0)]
+    row, = summary(out)["rows"]
+    assert row["failed_episodes"] == 1 and row["failure_reasons"] == {"worker died twice": 1}
+
+
+# ---------------------------------------------------------------------------------------------------
+# Bad input: exit code 2, the accepted values in the message, no traceback
+# ---------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(("args", "expected"), [
+    (["--policy", "no-such-policy"], "accepted: oracle, random"),
+    (["--policy", "oracle", "--families", "corner,napkin"], "'napkin'; accepted: corner, triangle, half, tshirt"),
+    (["--policy", "oracle", "--splits", "seen,unseen"], "'unseen'; accepted: seen, unseen-instructions, unseen-tasks"),
+    (["--policy", "oracle", "--mode", "hand"], "accepted: arm, picker"),
+    (["--policy", "tests.test_harness:NoSuchPolicy"], "cannot import policy"),
+    (["--policy", "oracle", "--families", ""], "unknown family (none given); accepted: corner"),
+])
+def test_bad_names_exit_2(args: list[str], expected: str, tmp_path: Path, capsys) -> None:
+    assert bench("run", *args, "--out", tmp_path / "run") == 2
+    error = capsys.readouterr().err
+    assert expected in error and "Traceback" not in error
+    assert not (tmp_path / "run").exists()   # refused before anything was written
+
+
+def test_missing_checkpoint_exit_2(tmp_path: Path, capsys) -> None:
+    assert bench("run", "--policy", "random", "--checkpoint", tmp_path / "missing.pt", "--out", tmp_path / "run") == 2
+    assert "missing.pt' not found" in capsys.readouterr().err
+
+
+def test_corrupt_instruction_file_names_the_line(tmp_path: Path, capsys) -> None:
+    path = tmp_path / "instructions.jsonl"
+    path.write_text('{"family": "corner", "subtask": "top_left", "text": "Fold the top left corner in."}\n'
+                    '{"family": "corner", "subtask": "top_left", "text": \n')
+    assert bench("run", "--policy", "oracle", "--instructions", path, "--out", tmp_path / "run") == 2
+    error = capsys.readouterr().err
+    assert f"{path}:2: invalid JSON" in error and "Traceback" not in error
+
+
+def test_cli_import_is_light() -> None:
+    code = ("import sys, benchmark.cli; heavy = [m for m in ('torch', 'mujoco', 'ray', 'dm_control') "
+            "if m in sys.modules]; print(heavy)")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
+    assert result.stdout.strip() == "[]"
+
+
+def test_cli_names_match_the_simulator() -> None:
+    from benchmark import cli
+    from tasks.families import FAMILY_IDS, SPLITS
+    from tasks.scene import MODES
+    assert (cli.FAMILIES, cli.SPLITS, cli.MODES) == (FAMILY_IDS, SPLITS, MODES)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Broken policies: the episode fails with its reason, the run goes on, the summary counts them
+# ---------------------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_nan_policy_fails_episodes_and_max_failures_stops(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "run"
+    args = ["run", "--policy", "tests.test_harness:NaNPolicy", *SMALL, "--instances", 2, "--workers", 1,
+            "--out", out]
+    assert bench(*args, "--quiet", "--max-failures", 0) == 1      # stops after the first failure
+    assert "--max-failures 0" in capsys.readouterr().err
+    assert len(stored(out)) == 1
+    assert bench(*args, "--jsonl") == 0                            # resumes: the second episode runs too
+    new, = jsonl_records(capsys.readouterr().out)
+    assert new["instance"] == 1 and "final_particles" not in new
+    for record, _ in stored(out).values():
+        assert record["failure_kind"] == "policy" and not record["success"]
+        assert record["failure_reason"].startswith("policy returned a non-finite action")
+    row, = summary(out)["rows"]
+    assert row["episodes"] == 2 and row["failed_episodes"] == 2 and row["failure_reasons"] == {"non-finite action": 2}
+    capacity = summary(out)["capacity"]
+    if NaNPolicy().torch_module() is None:
+        assert capacity is None
+    else:
+        assert (capacity["params_total"], capacity["flops"], capacity["macs"]) == (30, 48, 24)
+
+
+def test_capacity_command(capsys) -> None:
+    assert bench("capacity", "--policy", "random") == 0
+    assert "no learned parameters" in capsys.readouterr().out
+    pytest.importorskip("torch")
+    assert bench("capacity", "--policy", "tests.test_harness:NaNPolicy", "--threads", 1) == 0
+    capacity = json.loads(capsys.readouterr().out)
+    assert (capacity["params_total"], capacity["flops"], capacity["threads"]) == (30, 48, 1)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("policy", "kind", "reason", "category"), [
+    ("RaisingPolicy", "policy", "policy raised RuntimeError: the network exploded", "policy raised RuntimeError"),
+    ("OffTablePolicy", "action", "invalid action: pick point [0.5, 0.0, 0.0] is outside the workspace",
+     "invalid action"),
+])
+def test_failing_policy_is_recorded(policy: str, kind: str, reason: str, category: str, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    assert bench("run", "--policy", f"tests.test_harness:{policy}", *SMALL, "--instances", 1, "--workers", 1,
+                 "--quiet", "--out", out) == 0
+    (record, _), = stored(out).values()
+    assert record["failure_kind"] == kind and record["failure_reason"].startswith(reason)
+    assert not record["success"] and not record["policy_acted"]
+    row, = summary(out)["rows"]
+    assert row["failed_episodes"] == 1 and row["failure_reasons"] == {category: 1}
