@@ -19,7 +19,7 @@ Sizes and proportion ranges drawn by `make_cloth` (metres; outlines snap to whol
   two straight legs separated by a two-cell gap. Left-right symmetric.
 
 Garment spacing is chosen per instance so that the mesh holds about `_GARMENT_VERTICES` vertices
-whatever its drawn size (T-shirt spacing 0.018-0.023 m, trousers 0.020-0.025 m): the
+whatever its drawn size (T-shirt spacing 0.020-0.024 m, trousers 0.022-0.027 m): the
 simulator's cost grows with vertex count, and garments must simulate within twice the towel's time.
 """
 
@@ -36,7 +36,7 @@ CLOTH_KINDS = ("square", "rectangle", "tshirt", "trousers")
 # folded) and the centre is a vertex. 15 x 15 keeps the spacing close to the garments' 0.02 m.
 _TOWEL_VERTICES_PER_SIDE = 15
 # Vertices aimed at for a garment; cell rounding puts actual counts within about 10 % of this.
-_GARMENT_VERTICES = 290
+_GARMENT_VERTICES = 250  # about the towel's 225: a garment action then costs well under 2x a towel action
 
 
 @dataclass(frozen=True, eq=False)  # eq=False: field-wise == on arrays would raise, not compare

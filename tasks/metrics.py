@@ -66,13 +66,14 @@ def edge_strain(vertices: np.ndarray, edges: np.ndarray, rest_lengths: np.ndarra
 def layer_penetration(before: np.ndarray, after: np.ndarray, spacing_m: float, min_separation_m: float) -> float:
     """Fraction of the folded flap that ended up *below* the layer it was laid on, after one move.
 
-    The flap is what moved more than two grid spacings, the base what moved less than half of one. A flap
+    The flap is what moved more than three grid spacings (the vertices right at the crease, where the layers
+    necessarily meet, are left out), the base what moved less than half of one. A flap
     vertex overlapping a base vertex in the top-down view (closer than half a spacing) must lie at least
     `min_separation_m` (a vertex radius) above it: self-collision keeps layers two radii apart, and
     without it the flap sinks into or below the base (25-50 % below, REFERENCE section 6).
     """
     displacement = np.linalg.norm(after[:, :2] - before[:, :2], axis=1)
-    flap = np.nonzero(displacement > 2 * spacing_m)[0]
+    flap = np.nonzero(displacement > 3 * spacing_m)[0]
     base = np.nonzero(displacement < 0.5 * spacing_m)[0]
     if len(flap) == 0 or len(base) == 0:
         return 0.0

@@ -39,6 +39,7 @@ class SceneConfig:
     camera_fovy_deg: float = 48.0
     timestep_s: float = 0.005
     solver_iterations: int = 50
+    solver_tolerance: float = 1e-5   # MuJoCo's 1e-8 costs 20 % more time with the same folds
     material: ClothMaterial = field(default_factory=ClothMaterial)
 
     def camera(self) -> CameraInfo:
@@ -65,7 +66,7 @@ class Scene:
         root = mjcf.RootElement(model="langfold")
         root.compiler.angle = "radian"
         root.option.set_attributes(timestep=config.timestep_s, integrator="discrete", solver="CG",
-                                   iterations=config.solver_iterations)
+                                   iterations=config.solver_iterations, tolerance=config.solver_tolerance)
         size = max(640, config.image_size)
         getattr(root.visual, "global").set_attributes(offwidth=size, offheight=size)
         root.visual.quality.shadowsize = 0

@@ -23,7 +23,7 @@ EXPECTED_KEYPOINTS = {
         "right_hem_outer", "right_hem_inner", "crotch",
     ),
 }
-VERTEX_RANGES = {"square": (225, 225), "rectangle": (165, 195), "tshirt": (250, 330), "trousers": (250, 350)}
+VERTEX_RANGES = {"square": (225, 225), "rectangle": (165, 195), "tshirt": (215, 290), "trousers": (215, 290)}
 EPS = 1e-9
 
 
@@ -226,7 +226,7 @@ def test_vertex_counts_and_spacing_bounded(kind: str) -> None:
     low, high = VERTEX_RANGES[kind]
     for mesh in meshes(kind):
         assert low <= len(mesh.vertices) <= high
-        assert 0.018 <= mesh.spacing <= 0.026
+        assert 0.018 <= mesh.spacing <= 0.028
 
 
 @pytest.mark.parametrize("kind", CLOTH_KINDS)
