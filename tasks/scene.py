@@ -77,7 +77,9 @@ class Scene:
         root.worldbody.add("geom", name="table", type="plane", size=[0.6, 0.6, 0.01], material="table")
         root.worldbody.add("camera", name="top", pos=list(self.camera_info.position),
                            xyaxes=[1, 0, 0, 0, 1, 0], fovy=config.camera_fovy_deg)
-        root.worldbody.add("camera", name="side", pos=[0.0, -0.95, 0.75], xyaxes=[1, 0, 0, 0, 0.6, 0.8], fovy=50)
+        # Diagonally opposite the arm, so the robot does not hide the cloth in pictures for people.
+        root.worldbody.add("camera", name="side", pos=[0.55, 0.75, 0.8],
+                           xyaxes=[-0.806, 0.591, 0.0, -0.386, -0.526, 0.758], fovy=50)
 
         material = config.material
         mass = material.areal_density_kg_m2 * float(triangle_areas(vertices, triangles).sum())
@@ -119,8 +121,7 @@ class Scene:
         self.gripper_body_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, gripper_name)
         self.mocap_id = int(m.body_mocapid[self.gripper_body_id]) if mode == "picker" else -1
         self.table_depth = config.camera_height_m
-        self._renderer = None
-        self._render_size = None
+        self._renderers: dict[tuple[int, int], object] = {}
         if self.arm is not None:
             self.arm.bind(m, self.data)
             self.arm.home(self.data)
@@ -136,12 +137,11 @@ class Scene:
 
     # -- rendering -----------------------------------------------------------------------------------
     def _renderer_for(self, width: int, height: int):
+        # One renderer per image size: depth observations and RGB pictures alternate while recording.
         import mujoco
-        if self._renderer is None or self._render_size != (width, height):
-            self.close()
-            self._renderer = mujoco.Renderer(self.model, height, width)
-            self._render_size = (width, height)
-        return self._renderer
+        if (width, height) not in self._renderers:
+            self._renderers[(width, height)] = mujoco.Renderer(self.model, height, width)
+        return self._renderers[(width, height)]
 
     def render_depth(self) -> np.ndarray:
         """Top-down depth image (H, W) float32, metres along the optical axis; the robot is not drawn."""
@@ -158,11 +158,14 @@ class Scene:
 
     def render_rgb(self, camera: str = "side", size: int = 320) -> np.ndarray:
         """An RGB picture for people (robot drawn), uint8 (H, W, 3)."""
+        import mujoco
         renderer = self._renderer_for(size, size)
-        renderer.update_scene(self.data, camera=camera)
+        option = mujoco.MjvOption()
+        option.geomgroup[ROBOT_GEOM_GROUP] = 1   # MuJoCo hides groups 3-5 by default
+        renderer.update_scene(self.data, camera=camera, scene_option=option)
         return renderer.render().copy()
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        for renderer in self._renderers.values():
+            renderer.close()
+        self._renderers.clear()
