@@ -54,6 +54,8 @@ class PrimitiveConfig:
     carry_speed_m_s: float = 0.5        # mean speed along the arc; 0.8 is 30 % faster but overstretches (39 %) a triangle fold
     min_carry_s: float = 0.35
     place_clearance_m: float = 0.006    # lower the grasped vertex onto, not into, the layer beneath
+    max_auto_lift_m: float = 0.15       # higher lifts descend so fast that layers pass through (REFERENCE 6)
+    stack_radius_m: float = 0.02        # the cloth within this distance (top-down) of the place point is "beneath"
     hold_steps: int = 10                # let the cloth follow before opening
     settle_speed_m_s: float = 0.03      # at rest once every vertex is slower than this ...
     settle_quiet_steps: int = 5         # ... for this many consecutive steps
@@ -111,8 +113,16 @@ def execute(scene: Scene, action: PickPlace, default_lift_m: float, rest_lengths
 
     start = positions[vertex]
     end = action.place.copy()
-    end[2] = max(end[2], 0.0) + config.place_clearance_m
-    lift = default_lift_m if action.lift_m is None else action.lift_m
+    # Lower onto whatever already lies at the place point, as a gripper that stops on contact would:
+    # pressing a folded flap into a stack of layers overstretched it (38 % strain).
+    end[2] = max(end[2], 0.0, _stack_top(positions, end, config.stack_radius_m)) + config.place_clearance_m
+    if action.lift_m is None:
+        # The family's lift, raised to half the fold distance (at most 0.15 m) for long folds: a flap
+        # lifted less than that drags over the cloth beneath and stretched 38 % in a triangle fold.
+        fold_distance = float(np.linalg.norm(end[:2] - start[:2]))
+        lift = max(default_lift_m, min(0.5 * fold_distance, config.max_auto_lift_m))
+    else:
+        lift = action.lift_m
     arc_length = np.linalg.norm(end - start) + 2 * lift
     steps = int(np.ceil(max(config.min_carry_s, arc_length / config.carry_speed_m_s) / model.opt.timestep))
     path, velocity = carry_path(start, end, lift, steps)
@@ -157,6 +167,12 @@ def execute(scene: Scene, action: PickPlace, default_lift_m: float, rest_lengths
         scene.arm.home(data)
         mujoco.mj_forward(model, data)
     return PrimitiveReport(vertex, sim_steps + settle_steps, settle_steps, time.perf_counter() - started, max_strain)
+
+
+def _stack_top(positions: np.ndarray, point: np.ndarray, radius_m: float) -> float:
+    """Height of the highest cloth vertex within `radius_m` of `point` seen from above (0 if none)."""
+    near = np.linalg.norm(positions[:, :2] - point[:2], axis=1) < radius_m
+    return float(positions[near, 2].max()) if near.any() else 0.0
 
 
 def _move_gripper(scene: Scene, target: np.ndarray, velocity: np.ndarray, teleport: bool = False) -> None:
