@@ -21,7 +21,7 @@ from tasks.env import FoldingEnv, TaskSpec
 from tasks.families import FAMILY_IDS
 from tasks.metrics import edge_strain, layer_penetration
 from tasks.primitive import InvalidActionError, PickPlace
-from tasks.scene import ClothMaterial, SceneConfig
+from tasks.scene import MODES, ClothMaterial, SceneConfig
 
 CARRY_STRAIN_BOUND = 0.12
 PENETRATION_BOUND = 0.05
@@ -54,6 +54,19 @@ class ReleaseProbe:
     def __exit__(self, *exc):
         import mujoco
         mujoco.mj_step = self._step
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("family", FAMILY_IDS)
+def test_every_scene_compiles_and_steps_without_warnings(family, mode):
+    import mujoco
+    env = FoldingEnv(TaskSpec(family, 0, "seen", mode))
+    timestep = env.reset()
+    for _ in range(100):
+        mujoco.mj_step(env.scene.model, env.scene.data)
+    assert env.failure is None and timestep.observation.mask.any()
+    assert all(w.number == 0 for w in env.scene.data.warning)
+    env.close()
 
 
 @pytest.fixture(scope="module", params=FAMILY_IDS)
