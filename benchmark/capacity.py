@@ -18,7 +18,7 @@ Caveats that apply to every number produced here:
   measured in the same run (same machine, same thread count); never gate on milliseconds.
 
 torch is an optional dependency: it is imported inside the functions, never at module import,
-so that ``benchmark.report`` can use :class:`Capacity` without torch installed.
+so that ``benchmark.summary`` can use :class:`Capacity` without torch installed.
 """
 
 from __future__ import annotations

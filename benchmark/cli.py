@@ -170,7 +170,8 @@ def _capacity(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace, command: str) -> int:
     from pathlib import Path
 
-    from benchmark.report import SummaryError, build_reports
+    from benchmark.report import build_reports
+    from benchmark.summary import SummaryError
 
     try:
         written = build_reports([Path(d) for d in args.run_dirs], Path(args.out), command)

@@ -8,14 +8,14 @@ process writes the store.
 
 Crash handling: a worker process that dies takes its pool down with every episode in flight, and which
 of them killed it is unknown. Those episodes are retried one at a time (isolated), so a second death is
-attributed exactly: that episode is recorded as failed "worker died twice" and the run goes on.
+attributed exactly: that episode is recorded as failed "worker died twice" and the run goes on. The
+executors themselves (in-process, process pool, Ray) are in benchmark.executors.
 """
 from __future__ import annotations
 
 import hashlib
 import importlib.util
 import json
-import os
 import subprocess
 import sys
 import time
@@ -26,25 +26,16 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, TextIO
 
-from benchmark.episode import POLICY_FAILURE_KINDS, compute_reference, failed_record, reference_key, run_episode
+from benchmark.episode import POLICY_FAILURE_KINDS, failed_record, reference_key
+from benchmark.executors import EXECUTORS, RAY_MISSING, Executor, RunError, RunStopped, Task, WorkerDied, make_executor
 from benchmark.store import ConfigMismatchError, Reference, Store, config_hash
+from benchmark.summary import CUSTOM_SPLIT, make_summary, write_summary
 from tasks.env import TaskSpec, plan_episode
 from tasks.families import FAMILY_IDS, SPLITS
 from tasks.instructions import Instruction, InstructionFileError, load_instruction_file
 from tasks.scene import MODES
 
-EXECUTORS = ("local", "ray")
 WORKER_DIED_TWICE = "worker died twice"
-RAY_MISSING = "--executor ray needs the optional dependency ray: pip install 'ray>=2.40' (or 'langfold[ray]')"
-
-
-class RunError(ValueError):
-    """Bad input (unknown name, missing file, ...): reported to the user, exit code 2."""
-
-
-class RunStopped(RuntimeError):
-    """The run stopped early (too many policy failures, workers that cannot start or that die computing
-    a reference); the store keeps what finished. Exit code 1."""
 
 
 @dataclass(frozen=True)
@@ -74,21 +65,6 @@ class Job:
     spec: TaskSpec
     reference_key: str
     record_path: str | None
-
-
-@dataclass(frozen=True)
-class Task:
-    """What a worker executes: an oracle reference rollout, or one episode scored against one."""
-    kind: str                  # "reference" | "episode"
-    spec: TaskSpec
-    key: str                   # reference key
-    reference: Reference | None = None
-    record_path: str | None = None
-    job_index: int = -1
-
-    @property
-    def ident(self) -> str:
-        return self.key if self.kind == "reference" else f"episode/{self.job_index}"
 
 
 @dataclass
@@ -198,7 +174,7 @@ def prepare(options: RunOptions) -> Prepared:
     if options.instructions is not None:
         if options.splits is not None:
             raise RunError("--splits and --instructions exclude each other: a custom instruction file "
-                           "is evaluated as its own split, 'custom'")
+                           f"is evaluated as its own split, '{CUSTOM_SPLIT}'")
         try:
             custom = load_instruction_file(options.instructions)
         except InstructionFileError as error:
@@ -210,7 +186,7 @@ def prepare(options: RunOptions) -> Prepared:
             raise RunError(f"instruction file {options.instructions} has no instruction for famil"
                            f"{'y' if len(missing) == 1 else 'ies'} {', '.join(missing)}; it covers: "
                            f"{', '.join(f for f in FAMILY_IDS if f in covered)} (choose with --families)")
-        splits: tuple[str, ...] = ("custom",)
+        splits: tuple[str, ...] = (CUSTOM_SPLIT,)
     else:
         splits = _check_names(SPLITS if options.splits is None else tuple(options.splits), SPLITS, "split")
     policy = load_checked_policy(options.policy, options.checkpoint)
@@ -249,202 +225,6 @@ def _episode_jobs(prepared: Prepared, families: tuple[str, ...], splits: tuple[s
 
 def episode_key(spec: TaskSpec) -> tuple[str, str, int, int]:
     return spec.family, spec.split, int(spec.instance), int(spec.seed)
-
-
-# ---------------------------------------------------------------------------------------------------
-# Workers: one policy per process, loaded once
-# ---------------------------------------------------------------------------------------------------
-# Per-process worker state. A module global is the only way a ProcessPoolExecutor initializer can hand
-# objects to later tasks in the same process; it holds the loaded policy, never random state.
-_WORKER: dict[str, Any] = {}
-
-
-def _pin_threads() -> None:
-    """One intra-op thread per worker: parallelism comes from the workers, and a fixed thread count keeps
-    float reductions (hence results) identical whatever the number of workers."""
-    for variable in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ[variable] = "1"
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(1)
-
-
-def _init_worker(policy_name: str, checkpoint: str | None, custom: tuple[Instruction, ...] | None) -> None:
-    _pin_threads()
-    _WORKER.clear()
-    _WORKER["key"] = (policy_name, checkpoint, custom)
-    _WORKER["custom"] = custom
-    try:
-        from policies.registry import load_policy
-        _WORKER["policy"] = load_policy(policy_name, checkpoint)
-    except Exception as error:  # noqa: BLE001 - reported by the first task (an initializer error would
-        _WORKER["error"] = f"{type(error).__name__}: {error}"   # break the pool and look like a crash)
-
-
-def execute_task(task: Task, policy: Any = None, custom: tuple[Instruction, ...] | None = None) -> Any:
-    """Runs one task, with the given policy or the worker's own."""
-    if task.kind == "reference":
-        return compute_reference(task.spec)
-    if policy is None:
-        if "error" in _WORKER:
-            raise RuntimeError(f"the worker could not load the policy: {_WORKER['error']}")
-        policy, custom = _WORKER["policy"], _WORKER["custom"]
-    return run_episode(task.spec, policy, task.reference, custom, task.record_path)
-
-
-def _worker_error() -> str | None:
-    return _WORKER.get("error")
-
-
-def _ray_execute(task: Task, policy_name: str, checkpoint: str | None, custom: tuple[Instruction, ...] | None) -> Any:
-    # Ray reuses worker processes: load the policy on a process's first task only.
-    if _WORKER.get("key") != (policy_name, checkpoint, custom):
-        _init_worker(policy_name, checkpoint, custom)
-    return execute_task(task)
-
-
-class WorkerDied(Exception):
-    """Outcome of a task whose worker process died while the task was in flight."""
-
-
-# ---------------------------------------------------------------------------------------------------
-# Executors: submit tasks, collect (task, outcome) pairs
-# ---------------------------------------------------------------------------------------------------
-class InProcessExecutor:
-    """`--workers 1`: runs tasks in this process (no crash isolation, easiest to debug)."""
-    capacity = 1
-
-    def __init__(self, policy: Any, custom: tuple[Instruction, ...] | None):
-        _pin_threads()
-        self._policy, self._custom, self._queue = policy, custom, deque()
-
-    def submit(self, task: Task) -> None:
-        self._queue.append(task)
-
-    def in_flight(self) -> int:
-        return len(self._queue)
-
-    def next_done(self) -> list[tuple[Task, Any]]:
-        task = self._queue.popleft()
-        return [(task, execute_task(task, self._policy, self._custom))]
-
-    def close(self) -> None:
-        self._queue.clear()
-
-
-class ProcessExecutor:
-    """`--workers N`: N spawned processes; a dead worker breaks the pool, which is then replaced."""
-
-    def __init__(self, workers: int, policy_name: str, checkpoint: str | None, custom: tuple[Instruction, ...] | None):
-        self.capacity = workers
-        self._initargs = (policy_name, checkpoint, custom)
-        self._futures: dict[Any, Task] = {}
-        self._pool = self._new_pool()
-        self._check_startup()
-
-    def _check_startup(self) -> None:
-        """One worker must start and load the policy, or every task would look like a crash of its own."""
-        from concurrent.futures.process import BrokenProcessPool
-
-        try:
-            error = self._pool.submit(_worker_error).result()
-        except BrokenProcessPool:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            raise RunStopped("worker processes die on start-up (see their output above); "
-                               "try --workers 1 to run in this process") from None
-        if error is not None:
-            self.close()
-            raise RunStopped(f"the worker could not load the policy: {error}")
-
-    def _new_pool(self):
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-        # spawn, not fork: MuJoCo's GL contexts and threads do not survive a fork.
-        return ProcessPoolExecutor(self.capacity, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_init_worker, initargs=self._initargs)
-
-    def submit(self, task: Task) -> None:
-        self._futures[self._pool.submit(execute_task, task)] = task
-
-    def in_flight(self) -> int:
-        return len(self._futures)
-
-    def next_done(self) -> list[tuple[Task, Any]]:
-        from concurrent.futures import FIRST_COMPLETED, wait
-        from concurrent.futures.process import BrokenProcessPool
-
-        done, _ = wait(self._futures, return_when=FIRST_COMPLETED)
-        future = next(iter(done))
-        task = self._futures.pop(future)
-        try:
-            return [(task, future.result())]
-        except BrokenProcessPool:
-            # Every unfinished task of the broken pool fails the same way; the culprit is one of them.
-            outcomes: list[tuple[Task, Any]] = [(task, WorkerDied())]
-            for other, other_task in self._futures.items():
-                finished = other.done() and not other.cancelled() and other.exception() is None
-                outcomes.append((other_task, other.result() if finished else WorkerDied()))
-            self._futures.clear()
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = self._new_pool()
-            return outcomes
-
-    def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
-
-
-class RayExecutor:
-    """`--executor ray`: the same tasks as Ray tasks (ray is optional and imported only here)."""
-
-    def __init__(self, address: str | None, workers: int | None, policy_name: str, checkpoint: str | None,
-                 custom: tuple[Instruction, ...] | None):
-        try:
-            import ray
-        except ImportError:
-            raise RunError(RAY_MISSING) from None
-        self._ray = ray
-        # Local workers must import what the driver imports (e.g. a policy given as package.module:Class).
-        path = os.pathsep.join(p for p in sys.path if p and Path(p).is_dir())
-        ray.init(address=address, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True,
-                 runtime_env={"env_vars": {"PYTHONPATH": path, "OMP_NUM_THREADS": "1"}})
-        self.capacity = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
-        # max_retries=0: retries are ours (once, then "worker died twice"), as with local processes.
-        self._remote = ray.remote(max_retries=0, num_cpus=1)(_ray_execute)
-        self._args = (policy_name, checkpoint, custom)
-        self._refs: dict[Any, Task] = {}
-
-    def submit(self, task: Task) -> None:
-        self._refs[self._remote.remote(task, *self._args)] = task
-
-    def in_flight(self) -> int:
-        return len(self._refs)
-
-    def next_done(self) -> list[tuple[Task, Any]]:
-        from ray.exceptions import RayTaskError, WorkerCrashedError
-
-        ready, _ = self._ray.wait(list(self._refs), num_returns=1)
-        task = self._refs.pop(ready[0])
-        try:
-            return [(task, self._ray.get(ready[0]))]
-        except WorkerCrashedError:
-            return [(task, WorkerDied())]
-        except RayTaskError as error:   # an exception inside the task (a harness bug, or no policy there)
-            raise RunStopped(f"{task.ident} failed on a Ray worker: {error}") from None
-
-    def close(self) -> None:
-        for ref in self._refs:
-            self._ray.cancel(ref, force=True)
-        self._refs.clear()
-        self._ray.shutdown()
-
-
-def make_executor(prepared: Prepared):
-    options = prepared.options
-    if options.executor == "ray":
-        return RayExecutor(options.ray_address, options.workers, options.policy, options.checkpoint, prepared.custom)
-    workers = options.workers or os.cpu_count() or 1
-    if workers == 1:
-        return InProcessExecutor(prepared.policy, prepared.custom)
-    return ProcessExecutor(workers, options.policy, options.checkpoint, prepared.custom)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -491,7 +271,7 @@ class Scheduler:
     an episode becomes ready when its reference lands. After a worker death the suspects run one at a
     time, and nothing else runs beside them, until they are cleared or recorded as failed."""
 
-    def __init__(self, prepared: Prepared, store: Store, executor, progress: _Progress):
+    def __init__(self, prepared: Prepared, store: Store, executor: Executor, progress: _Progress):
         self.prepared, self.store, self.executor, self.progress = prepared, store, executor, progress
         self.tally = _Tally()
         self.references: dict[str, Reference] = {}
@@ -591,8 +371,8 @@ class RunResult:
     run_dir: Path
     computed: int              # episodes computed by this invocation
     total: int                 # episodes of the configuration
-    summary_path: Path | None
-    summary: dict | None
+    summary_path: Path
+    summary: dict
 
 
 def run(options: RunOptions, stdout: TextIO | None = None, stderr: TextIO | None = None) -> RunResult:
@@ -615,7 +395,8 @@ def run(options: RunOptions, stdout: TextIO | None = None, stderr: TextIO | None
         scheduler = None
         try:
             if pending:
-                executor = make_executor(prepared)
+                executor = make_executor(options.executor, options.workers, options.policy, options.checkpoint,
+                                         prepared.policy, prepared.custom, options.ray_address)
                 try:
                     scheduler = Scheduler(prepared, store, executor, progress)
                     scheduler.run(pending)
@@ -688,52 +469,31 @@ def measure_policy_capacity(policy: Any, spec: TaskSpec, custom: tuple[Instructi
         env.close()
 
 
-def _write_summary(prepared: Prepared, records: list[dict], invocations: list[dict],
-                   stderr: TextIO) -> tuple[dict | None, Path | None]:
-    from benchmark import report
-
-    if any(split not in report.SPLITS for split in prepared.config["splits"]):
-        stderr.write(f"summary.json not written: its schema (benchmark.report) accepts only the splits "
-                     f"{', '.join(report.SPLITS)}, not {', '.join(prepared.config['splits'])}\n")
-        return None, None
-    policy = prepared.policy
-    summary = {
-        "schema": report.SCHEMA_VERSION, "policy": prepared.options.policy,
-        "checkpoint": prepared.options.checkpoint, "demos": getattr(policy, "demos", None),
-        "mode": prepared.options.mode, "config_hash": prepared.config_hash, "versions": prepared.versions,
-        "command": prepared.options.command, "rows": report.summary_rows(scored(records)),
-        "capacity": _capacity(prepared, stderr), "throughput": throughput(invocations),
-    }
-    for optional in ("text_encoder", "image_size"):
-        if getattr(policy, optional, None) is not None:
-            summary[optional] = getattr(policy, optional)
-    return summary, report.write_summary(prepared.run_dir, summary)
+def _write_summary(prepared: Prepared, records: list[dict], invocations: list[dict], stderr: TextIO) -> tuple[dict, Path]:
+    options, policy = prepared.options, prepared.policy
+    summary = make_summary(
+        policy=options.policy, checkpoint=options.checkpoint, demos=getattr(policy, "demos", None), mode=options.mode,
+        config_hash=prepared.config_hash, versions=prepared.versions, command=options.command,
+        episodes=scored(records), capacity=_capacity(prepared, stderr), throughput=throughput(invocations),
+        text_encoder=getattr(policy, "text_encoder", None), image_size=getattr(policy, "image_size", None))
+    return summary, write_summary(prepared.run_dir, summary)
 
 
-def format_results(prepared: Prepared, records: list[dict], summary: dict | None, computed: int,
-                   summary_path: Path | None) -> str:
+def format_results(prepared: Prepared, records: list[dict], summary: dict, computed: int, summary_path: Path) -> str:
     lines = [f"run {prepared.run_dir}: {len(records)}/{len(prepared.jobs)} episodes, {computed} computed now"]
-    if summary is not None:
-        header = (f"{'family':<10}{'split':<21}{'episodes':>8}{'success':>9}  {'95% CI':<15}{'IoU>0.9':>8}"
-                  f"{'error m':>9}{'failed':>7}")
-        lines += [header, "-" * len(header)]
-        for row in summary["rows"]:
-            low, high = row["ci95"]
-            error = "—" if row["mean_error_m"] is None else f"{row['mean_error_m']:.4f}"
-            lines.append(f"{row['family']:<10}{row['split']:<21}{row['episodes']:>8}{100 * row['success_rate']:>8.1f}%  "
-                         f"[{100 * low:5.1f},{100 * high:5.1f}]  {100 * row['iou_success_rate']:>7.1f}%{error:>9}"
-                         f"{row['failed_episodes']:>7}")
-            for reason, count in sorted(row["failure_reasons"].items()):
-                lines.append(f"{'':<31}failed: {count} x {reason}")
-        rate = summary["throughput"]
-        lines.append(f"throughput: {rate['episodes_per_min']:.2f} episodes/min, {rate['actions_per_min']:.2f} "
-                     f"actions/min, wall {rate['wall_s']:.1f} s")
-    else:
-        for family in prepared.config["families"]:   # a custom split: counts only, no schema row
-            cell = [r for r in scored(records) if r["family"] == family]
-            lines.append(f"{family} / custom: {len(cell)} episodes, {sum(r['success'] for r in cell)} successes, "
-                         f"{sum(r['iou_success'] for r in cell)} IoU successes, "
-                         f"{sum(r['failure_reason'] is not None for r in cell)} failed")
-    if summary_path is not None:
-        lines.append(f"summary: {summary_path}")
+    header = (f"{'family':<10}{'split':<21}{'episodes':>8}{'success':>9}  {'95% CI':<15}{'IoU>0.9':>8}"
+              f"{'error m':>9}{'failed':>7}")
+    lines += [header, "-" * len(header)]
+    for row in summary["rows"]:
+        low, high = row["ci95"]
+        error = "—" if row["mean_error_m"] is None else f"{row['mean_error_m']:.4f}"
+        lines.append(f"{row['family']:<10}{row['split']:<21}{row['episodes']:>8}{100 * row['success_rate']:>8.1f}%  "
+                     f"[{100 * low:5.1f},{100 * high:5.1f}]  {100 * row['iou_success_rate']:>7.1f}%{error:>9}"
+                     f"{row['failed_episodes']:>7}")
+        for reason, count in sorted(row["failure_reasons"].items()):
+            lines.append(f"{'':<31}failed: {count} x {reason}")
+    rate = summary["throughput"]
+    lines.append(f"throughput: {rate['episodes_per_min']:.2f} episodes/min, {rate['actions_per_min']:.2f} "
+                 f"actions/min, wall {rate['wall_s']:.1f} s")
+    lines.append(f"summary: {summary_path}")
     return "\n".join(lines)

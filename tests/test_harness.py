@@ -167,6 +167,24 @@ def test_report_builds_files(oracle_run: Path, tmp_path: Path, capsys) -> None:
     assert "oracle" in (tmp_path / "reports" / "table2.md").read_text()
 
 
+@pytest.mark.slow
+def test_custom_instructions_give_a_summary_and_a_report(tmp_path: Path) -> None:
+    texts = ["Bring the upper left corner to the middle.", "Fold the top right corner onto the centre."]
+    path = tmp_path / "instructions.jsonl"
+    path.write_text("".join(json.dumps({"family": "corner", "subtask": subtask, "text": text}) + "\n"
+                            for subtask, text in zip(("top_left", "top_right"), texts)))
+    out = tmp_path / "run"
+    assert bench("run", "--policy", "oracle", "--instructions", path, "--mode", "picker", "--instances", 1,
+                 "--workers", 1, "--quiet", "--out", out) == 0
+    (record, _), = stored(out).values()
+    assert record["split"] == "custom" and record["instructions"] and set(record["instructions"]) <= set(texts)
+    rows = summary(out)["rows"]
+    assert [(r["family"], r["split"], r["episodes"], r["successes"]) for r in rows] == [("corner", "custom", 1, 1)]
+    assert all(r["success_rate"] == 1.0 for r in rows)
+    assert bench("report", out, "--out", tmp_path / "reports") == 0
+    assert "| custom instructions | R1 | oracle |" in (tmp_path / "reports" / "table2.md").read_text()
+
+
 # ---------------------------------------------------------------------------------------------------
 # Resume, crash safety, configuration guard
 # ---------------------------------------------------------------------------------------------------

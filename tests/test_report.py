@@ -12,13 +12,13 @@ from pathlib import Path
 import pytest
 
 from benchmark.capacity import Capacity
-from benchmark.report import (
+from benchmark.paper import PAPER_TABLE_II
+from benchmark.report import build_reports
+from benchmark.summary import (
     FAMILIES,
-    PAPER_TABLE_II,
     SPLITS,
     SummaryError,
     _CAPACITY_TYPES,
-    build_reports,
     load_summary,
     make_summary,
     summary_rows,
@@ -83,6 +83,16 @@ def test_summary_rows_counts_and_order() -> None:
     assert corner_seen["failed_episodes"] == 1
     assert corner_seen["failure_reasons"] == {"unstable simulation": 1, "grasp missed": 0}
     assert rows[1]["successes"] == 0 and rows[1]["failed_episodes"] == 0
+
+
+def test_custom_split_follows_the_standard_splits(tmp_path: Path) -> None:
+    records = [_episode("corner", "custom", True), _episode("corner", "unseen-tasks", False),
+               _episode("corner", "seen", True)]
+    assert [r["split"] for r in summary_rows(records)] == ["seen", "unseen-tasks", "custom"]
+    run = make_summary(policy="oracle", mode="picker", config_hash="c0ffee", versions={}, command="bench run",
+                       episodes=records[:1], throughput={"episodes_per_min": 1.0, "actions_per_min": 4.0, "wall_s": 60.0})
+    build_reports([write_summary(tmp_path / "run", run).parent], tmp_path / "out", REPORT_COMMAND, instruction_counts={})
+    assert "| custom instructions | R1 | oracle |" in (tmp_path / "out" / "table2.md").read_text()
 
 
 def test_summary_rows_rejects_bad_records() -> None:

@@ -1,0 +1,360 @@
+"""summary.json: the one file per evaluation run that reports are built from.
+
+Every evaluation run writes one ``summary.json`` into its run folder (via :func:`write_summary`);
+``bench report`` reads them back (via :func:`load_summary`, see benchmark.report). Rows are
+aggregated from per-episode records by :func:`summary_rows`; :func:`make_summary` assembles and
+validates a whole summary.
+
+summary.json schema (version 1) — this docstring is the authoritative definition
+--------------------------------------------------------------------------------
+
+Top level (all keys required unless marked optional; extra keys are allowed and ignored)::
+
+    schema        int        1
+    policy        str        "oracle", "random", "ours", "ours-nograph", "cliport", "foldsformer", ...
+    checkpoint    str|null   checkpoint file the policy was loaded from (null for oracle/random)
+    demos         int|null   demonstrations per family the checkpoint was trained on
+    mode          str        action mode of the harness, e.g. "picker"
+    config_hash   str        hash of the full evaluation configuration
+    versions      {str: str} package versions, e.g. {"langfold": "0.1.0", "mujoco": "4.0.1", "python": ...}
+    command       str        the command line that produced the run
+    rows          [row]      one per evaluated (family, split); see below; built by summary_rows()
+    capacity      obj|null   benchmark.capacity.Capacity.to_dict(), or null when not measured
+    throughput    obj        {"episodes_per_min": float, "actions_per_min": float, "wall_s": float}
+    text_encoder  str|null   (optional) name of the language encoder the policy used
+    image_size    int|[int, int]|null  (optional) observation image size in pixels (H, W)
+
+Row::
+
+    family            str    one of FAMILIES: corner, triangle, half, tshirt, trousers
+    split             str    one of ROW_SPLITS: seen, unseen-instructions, unseen-tasks, custom
+                             ("custom": a run with --instructions FILE, the user's own phrasings)
+    episodes          int    >= 1, episodes counted in this cell (only those where the policy acted)
+    successes         int    episodes whose final mean particle error < 0.0125 m vs the oracle rollout
+    success_rate      float  successes / episodes
+    ci95              [lo, hi]  Wilson 95% interval of success_rate (fractions)
+    iou_successes     int    episodes whose final cloth-mask IoU vs the oracle rollout > 0.9
+    iou_success_rate  float  iou_successes / episodes
+    iou_ci95          [lo, hi]  Wilson 95% interval of iou_success_rate
+    mean_error_m      float|null  mean final particle error over episodes that reported one
+    failed_episodes   int    episodes that ended with a failure reason (counted as non-successes)
+    failure_reasons   {str: int}  number of episodes per failure reason
+
+Rates are fractions in [0, 1]; tables print them as percentages.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from benchmark.capacity import Capacity
+from benchmark.stats import wilson_interval
+
+SCHEMA_VERSION = 1
+SUMMARY_FILENAME = "summary.json"
+
+FAMILIES: tuple[str, ...] = ("corner", "triangle", "half", "tshirt", "trousers")
+#: The three standard splits (the paper's); Table I counts instructions for these.
+SPLITS: tuple[str, ...] = ("seen", "unseen-instructions", "unseen-tasks")
+CUSTOM_SPLIT = "custom"
+#: Every split a row may have, in the order rows and tables list them.
+ROW_SPLITS: tuple[str, ...] = SPLITS + (CUSTOM_SPLIT,)
+
+
+class SummaryError(ValueError):
+    """A summary.json (or a summary dict) does not follow the schema; the message names file and key."""
+
+
+_EPISODE_KEYS = ("family", "split", "success", "iou_success", "final_error_m", "failure_reason")
+
+
+def is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _is_bool(value: object) -> bool:
+    # numpy booleans are not ``bool`` subclasses; accept them by type name to avoid a numpy import.
+    return isinstance(value, bool) or type(value).__name__ == "bool_"
+
+
+def summary_rows(episodes: Iterable[Mapping[str, Any]], known_failure_reasons: Iterable[str] = ()) -> list[dict]:
+    """Aggregate per-episode records into summary ``rows`` (see the schema above).
+
+    Each record needs ``family``, ``split``, ``success`` (bool), ``iou_success`` (bool),
+    ``final_error_m`` (float or None) and ``failure_reason`` (str or None). An episode with a
+    failure reason stays in the denominator as a non-success. ``known_failure_reasons`` are
+    listed with a zero count when they did not occur, so that rows share the same keys.
+
+    Rows are ordered by :data:`FAMILIES`, then :data:`ROW_SPLITS`.
+    """
+    known = list(known_failure_reasons)
+    cells: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
+    for index, record in enumerate(episodes):
+        for key in _EPISODE_KEYS:
+            if key not in record:
+                raise ValueError(f"episode record {index}: missing key '{key}'")
+        family, split = record["family"], record["split"]
+        if family not in FAMILIES:
+            raise ValueError(f"episode record {index}: unknown family {family!r}; expected one of {FAMILIES}")
+        if split not in ROW_SPLITS:
+            raise ValueError(f"episode record {index}: unknown split {split!r}; expected one of {ROW_SPLITS}")
+        for key in ("success", "iou_success"):
+            if not _is_bool(record[key]):
+                raise ValueError(f"episode record {index}: '{key}' must be a bool, got {record[key]!r}")
+        error = record["final_error_m"]
+        if error is not None and not _is_number(error):
+            raise ValueError(f"episode record {index}: 'final_error_m' must be a finite number or None, got {error!r}")
+        reason = record["failure_reason"]
+        if reason is not None and not isinstance(reason, str):
+            raise ValueError(f"episode record {index}: 'failure_reason' must be a str or None, got {reason!r}")
+        cells.setdefault((family, split), []).append(record)
+
+    rows = []
+    for family in FAMILIES:
+        for split in ROW_SPLITS:
+            records = cells.get((family, split))
+            if not records:
+                continue
+            n = len(records)
+            successes = sum(bool(r["success"]) for r in records)
+            iou_successes = sum(bool(r["iou_success"]) for r in records)
+            errors = [float(r["final_error_m"]) for r in records if r["final_error_m"] is not None]
+            reasons = dict.fromkeys(known, 0)
+            for r in records:
+                if r["failure_reason"] is not None:
+                    reasons[r["failure_reason"]] = reasons.get(r["failure_reason"], 0) + 1
+            rows.append(
+                {
+                    "family": family,
+                    "split": split,
+                    "episodes": n,
+                    "successes": successes,
+                    "success_rate": successes / n,
+                    "ci95": list(wilson_interval(successes, n)),
+                    "iou_successes": iou_successes,
+                    "iou_success_rate": iou_successes / n,
+                    "iou_ci95": list(wilson_interval(iou_successes, n)),
+                    "mean_error_m": sum(errors) / len(errors) if errors else None,
+                    "failed_episodes": sum(r["failure_reason"] is not None for r in records),
+                    "failure_reasons": reasons,
+                }
+            )
+    return rows
+
+
+def make_summary(
+    *,
+    policy: str,
+    mode: str,
+    config_hash: str,
+    versions: Mapping[str, str],
+    command: str,
+    episodes: Iterable[Mapping[str, Any]],
+    throughput: Mapping[str, float],
+    checkpoint: str | None = None,
+    demos: int | None = None,
+    capacity: Capacity | Mapping[str, Any] | None = None,
+    text_encoder: str | None = None,
+    image_size: int | tuple[int, int] | None = None,
+    known_failure_reasons: Iterable[str] = (),
+) -> dict:
+    """Assemble a schema-1 summary dict from per-episode records (rows via :func:`summary_rows`)."""
+    summary: dict[str, Any] = {
+        "schema": SCHEMA_VERSION,
+        "policy": policy,
+        "checkpoint": checkpoint,
+        "demos": demos,
+        "mode": mode,
+        "config_hash": config_hash,
+        "versions": dict(versions),
+        "command": command,
+        "rows": summary_rows(episodes, known_failure_reasons),
+        "capacity": capacity.to_dict() if isinstance(capacity, Capacity) else (None if capacity is None else dict(capacity)),
+        "throughput": dict(throughput),
+    }
+    if text_encoder is not None:
+        summary["text_encoder"] = text_encoder
+    if image_size is not None:
+        summary["image_size"] = list(image_size) if isinstance(image_size, tuple) else image_size
+    validate_summary(summary, "<make_summary>")
+    return summary
+
+
+class _Checker:
+    """Key/type checks that report ``<source>: <what> at '<dotted key>'``."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def fail(self, key: str, problem: str) -> None:
+        raise SummaryError(f"{self.source}: {problem} at key '{key}'")
+
+    def get(self, mapping: Mapping[str, Any], key: str, prefix: str = "") -> Any:
+        if key not in mapping:
+            raise SummaryError(f"{self.source}: missing key '{prefix}{key}'")
+        return mapping[key]
+
+    def check(self, ok: bool, key: str, expected: str, value: Any) -> None:
+        if not ok:
+            self.fail(key, f"expected {expected}, got {value!r}")
+
+
+def _check_interval(c: _Checker, value: Any, rate: float, key: str) -> None:
+    ok = (
+        isinstance(value, (list, tuple))
+        and len(value) == 2
+        and all(_is_number(v) for v in value)
+        and 0.0 <= value[0] <= value[1] <= 1.0
+    )
+    c.check(ok, key, "[lo, hi] with 0 <= lo <= hi <= 1", value)
+    # A Wilson interval always contains the point estimate; anything else is a corrupted file.
+    c.check(value[0] - 1e-9 <= rate <= value[1] + 1e-9, key, f"an interval containing the rate {rate}", value)
+
+
+def _check_row(c: _Checker, row: Any, prefix: str) -> tuple[str, str]:
+    c.check(isinstance(row, Mapping), prefix.rstrip("."), "an object", row)
+    family = c.get(row, "family", prefix)
+    c.check(family in FAMILIES, prefix + "family", f"one of {FAMILIES}", family)
+    split = c.get(row, "split", prefix)
+    c.check(split in ROW_SPLITS, prefix + "split", f"one of {ROW_SPLITS}", split)
+    episodes = c.get(row, "episodes", prefix)
+    c.check(is_int(episodes) and episodes >= 1, prefix + "episodes", "an integer >= 1", episodes)
+    for count_key, rate_key, ci_key in (
+        ("successes", "success_rate", "ci95"),
+        ("iou_successes", "iou_success_rate", "iou_ci95"),
+    ):
+        count = c.get(row, count_key, prefix)
+        c.check(is_int(count) and 0 <= count <= episodes, prefix + count_key, f"an integer in [0, {episodes}]", count)
+        rate = c.get(row, rate_key, prefix)
+        c.check(
+            _is_number(rate) and abs(rate - count / episodes) < 1e-6,
+            prefix + rate_key,
+            f"{count}/{episodes} = {count / episodes}",
+            rate,
+        )
+        _check_interval(c, c.get(row, ci_key, prefix), rate, prefix + ci_key)
+    error = c.get(row, "mean_error_m", prefix)
+    c.check(error is None or (_is_number(error) and error >= 0), prefix + "mean_error_m", "a number >= 0 or null", error)
+    failed = c.get(row, "failed_episodes", prefix)
+    c.check(is_int(failed) and 0 <= failed <= episodes, prefix + "failed_episodes", f"an integer in [0, {episodes}]", failed)
+    reasons = c.get(row, "failure_reasons", prefix)
+    c.check(
+        isinstance(reasons, Mapping) and all(isinstance(k, str) and is_int(v) and v >= 0 for k, v in reasons.items()),
+        prefix + "failure_reasons",
+        "an object of non-negative integer counts",
+        reasons,
+    )
+    return family, split
+
+
+_COUNT = (lambda v: is_int(v) and v >= 0, "an integer >= 0")
+_NUMBER = (lambda v: _is_number(v) and v >= 0, "a number >= 0")
+_CAPACITY_TYPES: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "params_total": _COUNT,
+    "params_trainable": _COUNT,
+    "params_frozen": _COUNT,
+    "macs": _COUNT,
+    "flops": _COUNT,
+    "flops_by_op": (lambda v: isinstance(v, Mapping) and all(is_int(n) for n in v.values()), "an object of integers"),
+    "latency_ms_median": _NUMBER,
+    "latency_ms_p95": _NUMBER,
+    "latency_calls": _COUNT,
+    "warmup_calls": _COUNT,
+    "threads": _COUNT,
+    "compiled": (lambda v: isinstance(v, bool), "a bool"),
+    "device": (lambda v: isinstance(v, str), "a string"),
+}
+# Must list exactly the fields of benchmark.capacity.Capacity (tests/test_report.py checks this).
+
+
+def validate_summary(summary: Any, source: str | Path) -> None:
+    """Raise :class:`SummaryError` naming ``source`` and the key when ``summary`` breaks the schema."""
+    c = _Checker(str(source))
+    if not isinstance(summary, Mapping):
+        raise SummaryError(f"{source}: expected a JSON object at top level, got {type(summary).__name__}")
+    schema = c.get(summary, "schema")
+    c.check(schema == SCHEMA_VERSION and is_int(schema), "schema", f"schema version {SCHEMA_VERSION}", schema)
+    policy = c.get(summary, "policy")
+    c.check(isinstance(policy, str) and bool(policy), "policy", "a non-empty string", policy)
+    checkpoint = c.get(summary, "checkpoint")
+    c.check(checkpoint is None or isinstance(checkpoint, str), "checkpoint", "a string or null", checkpoint)
+    demos = c.get(summary, "demos")
+    c.check(demos is None or (is_int(demos) and demos >= 0), "demos", "an integer >= 0 or null", demos)
+    for key in ("mode", "config_hash", "command"):
+        value = c.get(summary, key)
+        c.check(isinstance(value, str), key, "a string", value)
+    versions = c.get(summary, "versions")
+    c.check(
+        isinstance(versions, Mapping) and all(isinstance(v, str) for v in versions.values()),
+        "versions",
+        "an object of version strings",
+        versions,
+    )
+
+    rows = c.get(summary, "rows")
+    c.check(isinstance(rows, list), "rows", "a list", rows)
+    seen_cells: set[tuple[str, str]] = set()
+    for index, row in enumerate(rows):
+        cell = _check_row(c, row, f"rows[{index}].")
+        c.check(cell not in seen_cells, f"rows[{index}]", "each (family, split) at most once", cell)
+        seen_cells.add(cell)
+
+    capacity = c.get(summary, "capacity")
+    if capacity is not None:
+        c.check(isinstance(capacity, Mapping), "capacity", "an object or null", capacity)
+        for key, (ok, expected) in _CAPACITY_TYPES.items():
+            value = c.get(capacity, key, "capacity.")
+            c.check(ok(value), f"capacity.{key}", expected, value)
+
+    throughput = c.get(summary, "throughput")
+    c.check(isinstance(throughput, Mapping), "throughput", "an object", throughput)
+    for key in ("episodes_per_min", "actions_per_min", "wall_s"):
+        value = c.get(throughput, key, "throughput.")
+        c.check(_is_number(value) and value >= 0, f"throughput.{key}", "a number >= 0", value)
+
+    if summary.get("text_encoder") is not None:
+        c.check(isinstance(summary["text_encoder"], str), "text_encoder", "a string or null", summary["text_encoder"])
+    image_size = summary.get("image_size")
+    if image_size is not None:
+        ok = (is_int(image_size) and image_size > 0) or (
+            isinstance(image_size, (list, tuple)) and len(image_size) == 2 and all(is_int(v) and v > 0 for v in image_size)
+        )
+        c.check(ok, "image_size", "a positive integer or [height, width]", image_size)
+
+
+def _summary_path(run_dir: str | Path) -> Path:
+    path = Path(run_dir)
+    return path if path.suffix == ".json" else path / SUMMARY_FILENAME
+
+
+def write_summary(run_dir: str | Path, summary: Mapping[str, Any]) -> Path:
+    """Validate ``summary`` and write it as ``run_dir/summary.json``; returns the file path."""
+    path = _summary_path(run_dir)
+    validate_summary(summary, path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # allow_nan=False: NaN/Infinity are not JSON and would break other readers.
+    path.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    return path
+
+
+def load_summary(run_dir: str | Path) -> dict:
+    """Read and validate ``run_dir/summary.json`` (or a path to the JSON file itself)."""
+    path = _summary_path(run_dir)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no {SUMMARY_FILENAME} here (is this a run folder?)")
+    try:
+        summary = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as error:
+        raise SummaryError(f"{path}: not valid JSON ({error})") from None
+    validate_summary(summary, path)
+    return summary
+
+

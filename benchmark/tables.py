@@ -1,0 +1,277 @@
+"""Paper-style Tables I-III as :class:`benchmark.render.Table` objects, built from loaded run summaries.
+
+Table I counts instructions per family and split; Table II (with II-b and II-c) reports success per
+family and split; Table III reports model capacity. Our numbers come only from the summaries (see
+benchmark.summary); columns marked "paper" quote benchmark.paper.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Union
+
+from benchmark.paper import PAPER_TABLE_I, PAPER_TABLE_III, POLICY_TO_PAPER_METHOD, paper_success
+from benchmark.render import Table
+from benchmark.summary import CUSTOM_SPLIT, FAMILIES, ROW_SPLITS, SPLITS, is_int
+
+FAMILY_TITLES = {
+    "corner": "corner",
+    "triangle": "triangle",
+    "half": "half",
+    "tshirt": "T-shirt",
+    "trousers": "trousers",
+}
+SPLIT_TITLES = {
+    "seen": "seen instructions",
+    "unseen-instructions": "unseen instructions",
+    "unseen-tasks": "unseen tasks",
+    CUSTOM_SPLIT: "custom instructions",
+}
+
+NO_VALUE = "—"  # printed for cells with no data; never a number we did not measure
+
+InstructionCounts = Union[Mapping[str, Mapping[str, int]], Callable[[], Mapping[str, Mapping[str, int]]]]
+
+
+@dataclass
+class Run:
+    """One loaded run folder and the short id (R1, R2, ...) the tables use for it."""
+
+    run_id: str
+    path: Path
+    summary: dict
+    label: str = ""
+
+    @property
+    def policy(self) -> str:
+        return self.summary["policy"]
+
+    @property
+    def demos(self) -> int | None:
+        return self.summary["demos"]
+
+    def row(self, family: str, split: str) -> dict | None:
+        for row in self.summary["rows"]:
+            if row["family"] == family and row["split"] == split:
+                return row
+        return None
+
+
+def _pct(fraction: float) -> str:
+    return f"{100.0 * fraction:.1f}"
+
+
+def _rate_cell(successes: int, episodes: int, rate: float, ci: list[float]) -> str:
+    return f"{_pct(rate)}% ({successes}/{episodes}, CI {_pct(ci[0])}–{_pct(ci[1])})"
+
+
+def demos_text(demos: int | None) -> str:
+    return NO_VALUE if demos is None else str(demos)
+
+
+def resolve_instruction_counts(
+    instruction_counts: InstructionCounts | None,
+) -> tuple[dict[str, dict[str, int]] | None, str]:
+    """Our instruction counts and a sentence on where they came from (None when unavailable)."""
+    if instruction_counts is not None:
+        counts = instruction_counts() if callable(instruction_counts) else instruction_counts
+        source = "the instruction counts passed to build_reports"
+    else:
+        try:
+            # Imported here: the instruction module is optional for reporting and written separately.
+            from tasks.instructions import instruction_set
+        except ImportError as error:
+            return None, (
+                f"not available, `tasks.instructions.instruction_set` could not be imported ({error}); "
+                "only the paper's counts are shown"
+            )
+        counts = {family: {split: len(instruction_set(family, split)) for split in SPLITS} for family in FAMILIES}
+        source = "`len(tasks.instructions.instruction_set(family, split))`"
+    for family, by_split in counts.items():
+        for split, n in by_split.items():
+            if not is_int(n) or n < 0:
+                raise ValueError(f"instruction count for {family}/{split} must be an integer >= 0, got {n!r}")
+    return {family: dict(by_split) for family, by_split in counts.items()}, source
+
+
+def table_one(counts: dict[str, dict[str, int]] | None, source: str) -> Table:
+    header = ["Family"] + [SPLIT_TITLES[s] for s in SPLITS] + [f"paper: {SPLIT_TITLES[s]}" for s in SPLITS]
+    rows = []
+    totals: dict[str, int | None] = dict.fromkeys(SPLITS, 0)
+    for family in FAMILIES:
+        ours = []
+        for split in SPLITS:
+            value = (counts or {}).get(family, {}).get(split)
+            ours.append(NO_VALUE if value is None else str(value))
+            totals[split] = None if value is None or totals[split] is None else totals[split] + value
+        paper = [str(PAPER_TABLE_I[family][split]) for split in SPLITS]
+        rows.append([FAMILY_TITLES[family]] + ours + paper)
+    our_totals = [NO_VALUE if totals[s] is None else str(totals[s]) for s in SPLITS]
+    paper_totals = [str(sum(PAPER_TABLE_I[f][s] for f in FAMILIES)) for s in SPLITS]
+    rows.append(["Total"] + our_totals + paper_totals)
+    return Table(
+        title="Table I: number of instructions per family and split",
+        header=header,
+        rows=rows,
+        notes=[f"Our counts: {source}.", "Columns marked \"paper\" quote the paper's Table I."],
+        rule_before={len(FAMILIES)},
+    )
+
+
+def _runs_in_split(runs: list[Run], split: str) -> list[Run]:
+    return [run for run in runs if any(run.row(family, split) for family in FAMILIES)]
+
+
+def table_two(runs: list[Run]) -> list[Table]:
+    """Success (main), IoU success, and error/failure tables, grouped by split like the paper."""
+    ident = ["Split", "Run", "Policy", "Demos", "Mode"]
+    header_main = list(ident)
+    for family in FAMILIES:
+        header_main += [FAMILY_TITLES[family], f"{FAMILY_TITLES[family]}, paper %"]
+    header_plain = ident + [FAMILY_TITLES[f] for f in FAMILIES]
+
+    main_rows: list[list[str]] = []
+    iou_rows: list[list[str]] = []
+    error_rows: list[list[str]] = []
+    breaks: set[int] = set()
+    for split in ROW_SPLITS:
+        split_runs = _runs_in_split(runs, split)
+        if split_runs and main_rows:
+            breaks.add(len(main_rows))
+        for run in split_runs:
+            lead = [SPLIT_TITLES[split], run.run_id, run.policy, demos_text(run.demos), run.summary["mode"]]
+            main, iou, error = list(lead), list(lead), list(lead)
+            for family in FAMILIES:
+                row = run.row(family, split)
+                paper = paper_success(run.policy, run.demos, split, family)
+                if row is None:
+                    main.append(NO_VALUE)
+                    iou.append(NO_VALUE)
+                    error.append(NO_VALUE)
+                else:
+                    main.append(_rate_cell(row["successes"], row["episodes"], row["success_rate"], row["ci95"]))
+                    iou.append(_rate_cell(row["iou_successes"], row["episodes"], row["iou_success_rate"], row["iou_ci95"]))
+                    mean_error = row["mean_error_m"]
+                    error_text = NO_VALUE if mean_error is None else f"{1000.0 * mean_error:.1f} mm"
+                    error.append(f"{error_text}; {row['failed_episodes']} failed")
+                main.append(NO_VALUE if paper is None else f"{paper:.1f}")
+            main_rows.append(main)
+            iou_rows.append(iou)
+            error_rows.append(error)
+
+    success_rule = (
+        "Success: final state only, counting only episodes in which the policy acted; "
+        "mean particle position error against the oracle's own rollout from the same initial state < 0.0125 m."
+    )
+    main_notes = [
+        success_rule,
+        "Cells: success rate (successes/episodes, Wilson 95% CI in %).",
+        "Columns marked \"paper %\" quote the paper's Table II for the mapped method "
+        "(ours → Ours (full method), ours-nograph → Ours (w/o graph), cliport → CLIPort, "
+        "foldsformer → Foldsformer) trained with the same number of demonstrations (100 or 1000); "
+        f"{NO_VALUE} where the paper has no such number (oracle and random have no paper row; "
+        "the paper reports Foldsformer on seen instructions only).",
+        "The paper's success rule differs (see \"Differences from the paper\"), so the paper columns are context, "
+        "not a like-for-like comparison.",
+    ]
+    if _runs_in_split(runs, CUSTOM_SPLIT):
+        main_notes.append("Custom instructions: the phrasings of an instruction file given to "
+                          "`bench run --instructions FILE`; the paper has no such split.")
+    return [
+        Table("Table II: success rate per family and split", header_main, main_rows, main_notes, breaks, wide=True),
+        Table(
+            "Table II-b: mask IoU > 0.9 against the oracle rollout (reported alongside)",
+            header_plain,
+            iou_rows,
+            ["Cells: IoU success rate (successes/episodes, Wilson 95% CI in %). The paper uses this metric "
+             "only on the real robot."],
+            breaks,
+            wide=True,
+        ),
+        Table(
+            "Table II-c: mean final particle error and failed episodes",
+            header_plain,
+            error_rows,
+            ["Mean over episodes that reported an error; failed episodes (e.g. unstable simulation) count as "
+             "non-successes in Table II."],
+            breaks,
+            wide=True,
+        ),
+    ]
+
+
+def _scaled(value: float, scale: float) -> str:
+    """Fixed-point text for value/scale, with enough digits that tiny test models do not print 0.00."""
+    scaled = value / scale
+    if scaled == 0 or abs(scaled) >= 0.01:
+        return f"{scaled:.2f}"
+    return f"{scaled:.2g}"
+
+
+def _ms(value: float) -> str:
+    return f"{value:.1f}" if value >= 10 else f"{value:.2f}"
+
+
+def table_three(runs: list[Run]) -> list[Table]:
+    header = [
+        "Run", "Policy", "Demos", "Params (M)", "Trainable / frozen (M)", "MACs (G)", "FLOPs (G)",
+        "Latency median / p95 (ms)", "Threads", "Device", "Compiled",
+        "paper: Params (M)", "paper: FLOPS(G) as printed", "paper: Inference time (ms)",
+    ]
+    rows = []
+    notes = []
+    for run in runs:
+        capacity = run.summary["capacity"]
+        if capacity is None:
+            continue
+        paper = PAPER_TABLE_III.get(POLICY_TO_PAPER_METHOD.get(run.policy, ""))
+        rows.append(
+            [
+                run.run_id,
+                run.policy,
+                demos_text(run.demos),
+                _scaled(capacity["params_total"], 1e6),
+                f"{_scaled(capacity['params_trainable'], 1e6)} / {_scaled(capacity['params_frozen'], 1e6)}",
+                _scaled(capacity["macs"], 1e9),
+                _scaled(capacity["flops"], 1e9),
+                f"{_ms(capacity['latency_ms_median'])} / {_ms(capacity['latency_ms_p95'])}",
+                str(capacity["threads"]),
+                capacity["device"],
+                "yes" if capacity["compiled"] else "no",
+                NO_VALUE if paper is None else f"{paper['params_m']:.2f}",
+                NO_VALUE if paper is None else f"{paper['flops_g_as_printed']:.2f}",
+                NO_VALUE if paper is None else f"{paper['latency_ms']:.0f}",
+            ]
+        )
+        by_op = capacity["flops_by_op"]
+        if capacity["flops"] > 0 and by_op:
+            top = sorted(by_op.items(), key=lambda kv: -kv[1])[:3]
+            shares = ", ".join(f"`{op}` {100.0 * n / capacity['flops']:.1f}%" for op, n in top)
+            notes.append(f"{run.run_id} FLOPs by op (top 3): {shares}.")
+    if not rows:
+        notes.append("No run in this report measured capacity (all summaries have `capacity: null`).")
+    notes = [
+        "Per action: one forward pass on one observation. FLOPs from `torch.utils.flop_counter.FlopCounterMode` "
+        "(2 FLOPs per multiply-accumulate); MACs = FLOPs / 2. Scatter / index_add and elementwise ops are not "
+        "counted, so graph message passing is under-counted.",
+        "The paper's FLOPS(G) column mixes conventions: its CLIPort figure is close to a MAC count (thop), its "
+        "Foldsformer figure is 2 x MACs. Compare our MACs and FLOPs columns with that in mind.",
+        "Latency: `torch.inference_mode()`, fixed thread count, warm-up, `time.perf_counter`. These machines are "
+        "shared and noisy: compare latencies as ratios within one run, never across machines. The paper does not "
+        "state the hardware of its timings (its Foldsformer time is from a GPU).",
+    ] + notes
+    paper_rows = [
+        [method, f"{v['params_m']:.2f}", f"{v['flops_g_as_printed']:.2f}", f"{v['latency_ms']:.0f}"]
+        for method, v in PAPER_TABLE_III.items()
+    ]
+    return [
+        Table("Table III: model capacity per action", header, rows, notes, wide=True),
+        Table(
+            "Table III (paper): the paper's Table III, quoted",
+            ["paper: Method", "paper: Params (M)", "paper: FLOPS(G) as printed", "paper: Inference time (ms)"],
+            paper_rows,
+        ),
+    ]
+
