@@ -29,7 +29,7 @@ Row::
     family            str    one of FAMILIES: corner, triangle, half, tshirt, trousers
     split             str    one of ROW_SPLITS: seen, unseen-instructions, unseen-tasks, custom
                              ("custom": a run with --instructions FILE, the user's own phrasings)
-    episodes          int    >= 1, episodes counted in this cell (only those where the policy acted)
+    episodes          int    >= 1, episodes counted in this cell (those whose plan gives the policy at least one move)
     successes         int    episodes whose final mean particle error < 0.0125 m vs the oracle rollout
     success_rate      float  successes / episodes
     ci95              [lo, hi]  Wilson 95% interval of success_rate (fractions)
