@@ -22,7 +22,7 @@ from tasks.cloth import ClothMesh, make_cloth
 from tasks.families import FAMILY_IDS, SPLITS, Move, SubTask, check_split, get_family, policy_acts
 from tasks.metrics import mean_particle_error
 from tasks.primitive import PickPlace, PrimitiveConfig, PrimitiveReport, UnstableSimulationError, check_stable, execute
-from tasks.scene import MODES, Scene, SceneConfig
+from tasks.scene import MAX_ACTION_HEIGHT_M, MODES, WORKSPACE_HALF_M, Scene, SceneConfig
 
 STREAMS = {"eval": 0, "train": 1}
 SETTLE_AT_RESET_STEPS = 60     # let the cloth come to rest on the table before the first observation
@@ -189,7 +189,10 @@ class FoldingEnv(dm_env.Environment):
                 "mask": dm_env.specs.Array((size, size), bool, "mask")}
 
     def action_spec(self):
-        return dm_env.specs.BoundedArray((2, 3), np.float64, -0.36, 0.36, "pick_place")
+        # Rows: pick, place (x, y, z in metres); see PickPlace.validated for the exact rule.
+        low = np.array([[-WORKSPACE_HALF_M, -WORKSPACE_HALF_M, 0.0]] * 2)
+        high = np.array([[WORKSPACE_HALF_M, WORKSPACE_HALF_M, MAX_ACTION_HEIGHT_M]] * 2)
+        return dm_env.specs.BoundedArray((2, 3), np.float64, low, high, "pick_place")
 
     def close(self) -> None:
         if self.scene is not None:
