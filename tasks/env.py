@@ -225,6 +225,10 @@ class FoldingEnv(dm_env.Environment):
         pick, target = keypoints[move.pick], keypoints[move.target]
         place = pick + move.gamma * (target - pick)
         place[2] = target[2]
+        # A vertex pressed into the soft table contact can sit a fraction of a millimetre below z = 0:
+        # the oracle, like a camera, sees it on the table top.
+        pick, place = pick.copy(), place.copy()
+        pick[2], place[2] = max(pick[2], 0.0), max(place[2], 0.0)
         return PickPlace(pick, place)
 
     def observation(self) -> Observation:

@@ -189,3 +189,19 @@ def test_arm_mode_episode_folds_like_the_picker():
     assert np.linalg.norm(probe.at_release[0][:2] - action.validated().place[:2]) < LANDING_BOUND_M
     assert layer_penetration(before, env.cloth_positions(), env.cloth.spacing, env.scene_config.material.radius_m) <= PENETRATION_BOUND
     env.close()
+
+
+def test_oracle_sees_a_vertex_pressed_into_the_table_on_the_table_top():
+    import mujoco
+    env = FoldingEnv(TaskSpec("corner", 0, "seen", "picker"))
+    env.reset()
+    vertex = env.cloth.keypoints[env.plan[0].move.pick]
+    body = env.scene.vertex_body_ids[vertex]
+    # Slide joints are relative to the compiled rest position: push this vertex just below the table top.
+    z_joint = env.scene.model.jnt_qposadr[env.scene.model.body_jntadr[body]] + 2
+    env.scene.data.qpos[z_joint] -= env.cloth_positions()[vertex, 2] + 0.001
+    mujoco.mj_forward(env.scene.model, env.scene.data)
+    assert env.cloth_positions()[vertex, 2] < 0
+    action = env.oracle_action().validated()   # would raise InvalidActionError for z < 0
+    assert action.pick[2] == 0.0
+    env.close()
