@@ -132,9 +132,6 @@ class Scene:
         """Ground-truth vertex positions (N, 3), metres; for the oracle and the metrics only."""
         return self.data.xpos[self.vertex_body_ids].copy()
 
-    def cloth_velocities(self) -> np.ndarray:
-        return self.data.cvel[self.vertex_body_ids, 3:].copy()
-
     # -- rendering -----------------------------------------------------------------------------------
     def _renderer_for(self, width: int, height: int):
         # One renderer per image size: depth observations and RGB pictures alternate while recording.
