@@ -79,18 +79,16 @@ def _differences_section(runs: list[Run]) -> list[str]:
         "steps executed by the oracle, which inflates scores. Mask IoU > 0.9 against the oracle rollout (the "
         "paper's real-robot metric) is reported alongside in Table II-b.",
     ]
-    encoders = _per_run_values(runs, "text_encoder")
-    if encoders:
-        listed = "; ".join(f"{run.run_id} {value}" for run, value in encoders)
-        lines.append(f"- Text encoder: {listed} (the paper uses a frozen CLIP text encoder; its public code uses RN50).")
-    else:
-        lines.append("- Text encoder: no summary reports one (`text_encoder`); the paper uses a frozen CLIP text encoder.")
-    sizes = _per_run_values(runs, "image_size")
-    if sizes:
-        listed = "; ".join(f"{run.run_id} {_image_size_text(value)}" for run, value in sizes)
-        lines.append(f"- Image size: {listed} (the paper uses 224x224 top-down depth).")
-    else:
-        lines.append("- Image size: no summary reports one (`image_size`); the paper uses 224x224 top-down depth.")
+    for key, label, paper, show in (
+        ("text_encoder", "Text encoder", "the paper uses a frozen CLIP text encoder; its public code uses RN50", str),
+        ("image_size", "Image size", "the paper uses 224x224 top-down depth", _image_size_text),
+    ):
+        values = _per_run_values(runs, key)
+        if values:
+            listed = "; ".join(f"{run.run_id} {show(value)}" for run, value in values)
+            lines.append(f"- {label}: {listed} ({paper}).")
+        else:
+            lines.append(f"- {label}: no summary reports one (`{key}`); {paper}.")
     modes = "; ".join(f"{run.run_id} {run.summary['mode']}" for run in runs)
     lines.append(f"- Action mode as recorded by the harness: {modes}.")
     lines.append(

@@ -33,6 +33,7 @@ from benchmark.summary import CUSTOM_SPLIT, make_summary, write_summary
 from tasks.env import TaskSpec, plan_episode
 from tasks.families import FAMILY_IDS, SPLITS
 from tasks.instructions import Instruction, InstructionFileError, load_instruction_file
+from tasks.scene import SceneConfig   # episodes run in the default scene; its depth image size goes in the summary
 from tasks.scene import MODES
 
 WORKER_DIED_TWICE = "worker died twice"
@@ -475,7 +476,7 @@ def _write_summary(prepared: Prepared, records: list[dict], invocations: list[di
         policy=options.policy, checkpoint=options.checkpoint, demos=getattr(policy, "demos", None), mode=options.mode,
         config_hash=prepared.config_hash, versions=prepared.versions, command=options.command,
         episodes=scored(records), capacity=_capacity(prepared, stderr), throughput=throughput(invocations),
-        text_encoder=getattr(policy, "text_encoder", None), image_size=getattr(policy, "image_size", None))
+        text_encoder=getattr(policy, "text_encoder", None), image_size=getattr(policy, "image_size", SceneConfig().image_size))
     return summary, write_summary(prepared.run_dir, summary)
 
 
