@@ -11,14 +11,16 @@ def describe() -> dict:
     for family_id in FAMILY_IDS:
         family = FAMILIES[family_id]
         # The trousers' waist-to-hem fold has a variant per side under one sub-task id: list it once.
-        subtasks = {s.id: s for s in reversed(family.subtasks.values())}
+        subtasks: dict[str, object] = {}
+        for subtask in family.subtasks.values():
+            subtasks.setdefault(subtask.id, subtask)
         families.append({
             "family": family_id,
             "cloth": family.cloth_kind,
             "lift_m": family.lift_m,
             "rotation_deg": list(family.rotation_deg),
             "subtasks": [{"id": s.id, "role": s.role, "moves": [[m.pick, m.target, m.gamma] for m in s.moves]}
-                         for s in reversed(subtasks.values())],
+                         for s in subtasks.values()],
             "instructions": {split: len(instructions.instruction_set(family_id, split)) for split in SPLITS},
         })
     return {"families": families, "splits": list(SPLITS), "modes": list(MODES)}
