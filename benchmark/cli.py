@@ -33,6 +33,13 @@ def _csv(text: str) -> tuple[str, ...]:
     return tuple(part.strip() for part in text.split(",") if part.strip())
 
 
+def _key_value(text: str) -> tuple[str, str]:
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    return key.strip(), value.strip()
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bench", description="langfold: language-conditioned cloth folding benchmark")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -50,6 +57,8 @@ def _parser() -> argparse.ArgumentParser:
     run = commands.add_parser("run", help="evaluate a policy (resumable; results in runs/<policy>-<mode>-<hash8>)")
     run.add_argument("--policy", required=True, help="oracle, random, an entry point, or package.module:Class")
     run.add_argument("--checkpoint", help="checkpoint file of a learned policy")
+    run.add_argument("--policy-arg", action="append", default=[], metavar="KEY=VALUE", type=_key_value,
+                     help="an option of the policy's constructor, e.g. sigma_mm=3 (repeatable)")
     run.add_argument("--families", type=_csv, default=None, help="comma-separated (default: all five)")
     run.add_argument("--splits", type=_csv, default=None, help=f"comma-separated (default: {','.join(SPLITS)})")
     run.add_argument("--instances", type=int, default=50, help="instances per family and split (default 50)")
@@ -62,6 +71,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local one)")
     run.add_argument("--out", default=None, help="run folder (default runs/<policy>-<mode>-<hash8>)")
     run.add_argument("--record", type=int, default=0, metavar="K", help="GIFs of the first K episodes in <run>/videos")
+    run.add_argument("--reference-cache", default="runs/references.sqlite",
+                     help="oracle rollouts shared between runs (default runs/references.sqlite; 'none': per run)")
     run.add_argument("--max-failures", type=int, default=50, help="stop after this many policy failures (default 50)")
     verbosity = run.add_mutually_exclusive_group()
     verbosity.add_argument("--quiet", action="store_true", help="print only the final summary")
@@ -127,10 +138,12 @@ def _run(args: argparse.Namespace, command: str) -> int:
     from benchmark.runner import RunError, RunOptions, RunStopped, run
 
     options = RunOptions(
-        policy=args.policy, checkpoint=args.checkpoint, families=args.families, splits=args.splits,
+        policy=args.policy, checkpoint=args.checkpoint, policy_options=tuple(args.policy_arg),
+        families=args.families, splits=args.splits,
         instances=args.instances, seed=args.seed, mode=args.mode, instructions=args.instructions,
         workers=args.workers, executor=args.executor, ray_address=args.ray_address, out=args.out,
         record=args.record, max_failures=args.max_failures,
+        reference_cache=None if args.reference_cache.lower() == "none" else args.reference_cache,
         output="quiet" if args.quiet else "jsonl" if args.jsonl else "bar", command=command)
     try:
         run(options)

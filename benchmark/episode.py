@@ -1,11 +1,12 @@
 """One evaluation episode, as a pure function of its inputs (spec, policy, reference, instructions).
 
-The scoring rule (REFERENCE section 2, and tasks/metrics.py): the episode is compared with the oracle's
-own rollout from the same initial state, on the FINAL cloth state only, and it can only succeed if the
-policy executed at least one move:
+Scoring (the rules are defined, with their thresholds, in tasks/metrics.py):
 
-    success     = policy_acted and final mean particle error < SUCCESS_ERROR_M and no failure
-    iou_success = policy_acted and final top-down mask IoU   > SUCCESS_IOU     and no failure
+    success       = policy_acted and no failure and every policy move passes MOVE_RULE, each judged against
+                    the oracle's move run on a branch from the very state the policy acted on
+    paper_success = policy_acted and no failure and final mean particle error vs the oracle's full rollout
+                    < SUCCESS_ERROR_M (the paper's rule)
+    iou_success   = policy_acted and no failure and final top-down mask IoU vs that rollout > SUCCESS_IOU
 
 Per-move errors against the reference after the same move are recorded for analysis, never scored.
 A policy that raises, returns a non-finite or unusable action, or an action the environment refuses
@@ -28,7 +29,7 @@ from policies.base import Policy, PolicyOutput
 from tasks.env import FoldingEnv, PlannedStep, TaskSpec, oracle_rollout, plan_episode
 from tasks.families import FAMILY_IDS, SPLITS
 from tasks.instructions import Instruction
-from tasks.metrics import SUCCESS_ERROR_M, SUCCESS_IOU, mask_iou, mean_particle_error, top_down_mask
+from tasks.metrics import SUCCESS_ERROR_M, SUCCESS_IOU, mask_iou, mean_particle_error, move_score, top_down_mask
 from tasks.primitive import InvalidActionError, PickPlace
 
 # Keeps policy seeds apart from the environment's own streams (whose spawn keys start with 0 or 1).
@@ -112,6 +113,7 @@ class _Episode:
     def __init__(self, spec: TaskSpec, plan: Sequence[PlannedStep], reference: Reference):
         self.spec, self.reference = spec, reference
         self.actions: list[dict] = []
+        self.move_scores: list[dict] = []   # one score per move the policy executed
         self.failure: tuple[str, str, str] | None = None   # (kind, reason, category)
         self.policy_steps = 0
         self.policy_wall_s = 0.0
@@ -152,10 +154,12 @@ class _Episode:
         ok = policy_acted and self.failure is None
         self.record.update({
             "actions": self.actions,
+            "move_scores": self.move_scores,
             "step_errors_m": [a["error_m"] for a in self.actions],
             "final_error_m": _finite_or_none(error), "final_iou": _finite_or_none(iou),
             "policy_acted": policy_acted, "policy_steps": self.policy_steps, "moves_done": len(self.actions),
-            "success": bool(ok and error is not None and error < SUCCESS_ERROR_M),
+            "success": bool(ok and self.move_scores and all(m["success"] for m in self.move_scores)),
+            "paper_success": bool(ok and error is not None and error < SUCCESS_ERROR_M),
             "iou_success": bool(ok and iou is not None and iou > SUCCESS_IOU),
             "failure_kind": None if self.failure is None else self.failure[0],
             "failure_reason": None if self.failure is None else self.failure[1],
@@ -219,12 +223,25 @@ def run_episode(spec: TaskSpec, policy: Policy, reference: Reference | None = No
     return episode.finish(final, env.cloth.triangles, time.perf_counter() - started)
 
 
+class _Branch:
+    """The state a policy move starts from, so that the move can be scored against the oracle's move from
+    that very state (run on a branch of the simulation afterwards)."""
+
+    def __init__(self, env: FoldingEnv):
+        self.state = env.save_state()
+        self.before = env.cloth_positions()
+        self.planned = env.current()
+        self.oracle_action = env.oracle_action()
+        self.planned_step = env.step_index
+
+
 def _one_move(env: FoldingEnv, policy: Policy, timestep, episode: _Episode):
     """Executes the next planned move; on failure records it on `episode` and returns `timestep` as is."""
-    done = policy_wall = None
+    done = policy_wall = branch = None
     if env.actor() == "oracle":
         action = env.oracle_action()
     else:
+        branch = _Branch(env)
         episode.policy_steps += 1
         tic = time.perf_counter()
         try:
@@ -250,7 +267,36 @@ def _one_move(env: FoldingEnv, policy: Policy, timestep, episode: _Episode):
         episode.fail("simulation", env.failure, "unstable simulation")
         return next_timestep
     episode.add_move(env, done, policy_wall)
+    if branch is not None:
+        _score_move(env, episode, branch, action)
     return next_timestep
+
+
+def _same_action(a: PickPlace, b: PickPlace) -> bool:
+    a, b = a.validated(), b.validated()
+    return bool(np.array_equal(a.pick, b.pick) and np.array_equal(a.place, b.place) and a.lift_m == b.lift_m)
+
+
+def _score_move(env: FoldingEnv, episode: _Episode, branch: _Branch, action: PickPlace) -> None:
+    achieved = env.cloth_positions()
+    if _same_action(action, branch.oracle_action):
+        # The simulator is deterministic (tested): the same action from the same state gives this state.
+        oracle_after, failure, how = achieved, None, "identical action"
+    else:
+        oracle_after, failure = env.oracle_branch(branch.state, (branch.planned.move,))
+        how = "branch"
+    entry: dict[str, Any] = {"step": branch.planned_step, "subtask": branch.planned.subtask.id,
+                             "move": branch.planned.move_index, "counterfactual": how}
+    if failure is not None:
+        # The oracle itself fails from the state the policy acted on: the move cannot be scored.
+        episode.fail("reference", f"oracle counterfactual of step {branch.planned_step}: {failure}",
+                     "oracle counterfactual failed")
+        entry.update(moved_vertices=0, moved_error_m=None, rest_error_m=None, success=False)
+    else:
+        score = move_score(branch.before, achieved, oracle_after)
+        entry.update(moved_vertices=score.moved_vertices, moved_error_m=score.moved_error_m,
+                     rest_error_m=score.rest_error_m, success=score.success)
+    episode.move_scores.append(entry)
 
 
 def _write_gif(path: Path, frames: list[np.ndarray]) -> None:

@@ -74,14 +74,18 @@ def _pin_threads() -> None:
         sys.modules["torch"].set_num_threads(1)
 
 
-def _init_worker(policy_name: str, checkpoint: str | None, custom: tuple[Instruction, ...] | None) -> None:
+PolicyOptions = tuple[tuple[str, str], ...]   # --policy-arg KEY=VALUE pairs, hashable for the worker key
+
+
+def _init_worker(policy_name: str, checkpoint: str | None, custom: tuple[Instruction, ...] | None,
+                 options: PolicyOptions = ()) -> None:
     _pin_threads()
     _WORKER.clear()
-    _WORKER["key"] = (policy_name, checkpoint, custom)
+    _WORKER["key"] = (policy_name, checkpoint, custom, options)
     _WORKER["custom"] = custom
     try:
         from policies.registry import load_policy
-        _WORKER["policy"] = load_policy(policy_name, checkpoint)
+        _WORKER["policy"] = load_policy(policy_name, checkpoint, dict(options))
     except Exception as error:  # noqa: BLE001 - reported by the first task (an initializer error would
         _WORKER["error"] = f"{type(error).__name__}: {error}"   # break the pool and look like a crash)
 
@@ -101,10 +105,11 @@ def _worker_error() -> str | None:
     return _WORKER.get("error")
 
 
-def _ray_execute(task: Task, policy_name: str, checkpoint: str | None, custom: tuple[Instruction, ...] | None) -> Any:
+def _ray_execute(task: Task, policy_name: str, checkpoint: str | None, custom: tuple[Instruction, ...] | None,
+                 options: PolicyOptions = ()) -> Any:
     # Ray reuses worker processes: load the policy on a process's first task only.
-    if _WORKER.get("key") != (policy_name, checkpoint, custom):
-        _init_worker(policy_name, checkpoint, custom)
+    if _WORKER.get("key") != (policy_name, checkpoint, custom, options):
+        _init_worker(policy_name, checkpoint, custom, options)
     return execute_task(task)
 
 
@@ -148,9 +153,10 @@ class InProcessExecutor:
 class ProcessExecutor:
     """`--workers N`: N spawned processes; a dead worker breaks the pool, which is then replaced."""
 
-    def __init__(self, workers: int, policy_name: str, checkpoint: str | None, custom: tuple[Instruction, ...] | None):
+    def __init__(self, workers: int, policy_name: str, checkpoint: str | None, custom: tuple[Instruction, ...] | None,
+                 options: PolicyOptions = ()):
         self.capacity = workers
-        self._initargs = (policy_name, checkpoint, custom)
+        self._initargs = (policy_name, checkpoint, custom, options)
         self._futures: dict[Any, Task] = {}
         self._pool = self._new_pool()
         self._check_startup()
@@ -210,7 +216,7 @@ class RayExecutor:
     """`--executor ray`: the same tasks as Ray tasks (ray is optional and imported only here)."""
 
     def __init__(self, address: str | None, workers: int | None, policy_name: str, checkpoint: str | None,
-                 custom: tuple[Instruction, ...] | None):
+                 custom: tuple[Instruction, ...] | None, options: PolicyOptions = ()):
         try:
             import ray
         except ImportError:
@@ -223,7 +229,7 @@ class RayExecutor:
         self.capacity = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
         # max_retries=0: retries are ours (once, then "worker died twice"), as with local processes.
         self._remote = ray.remote(max_retries=0, num_cpus=1)(_ray_execute)
-        self._args = (policy_name, checkpoint, custom)
+        self._args = (policy_name, checkpoint, custom, options)
         self._refs: dict[Any, Task] = {}
 
     def submit(self, task: Task) -> None:
@@ -252,11 +258,12 @@ class RayExecutor:
 
 
 def make_executor(kind: str, workers: int | None, policy_name: str, checkpoint: str | None, policy: Any,
-                  custom: tuple[Instruction, ...] | None, ray_address: str | None = None) -> Executor:
+                  custom: tuple[Instruction, ...] | None, ray_address: str | None = None,
+                  options: PolicyOptions = ()) -> Executor:
     """The executor for ``--executor kind --workers workers`` (None: every core, or Ray's CPUs)."""
     if kind == "ray":
-        return RayExecutor(ray_address, workers, policy_name, checkpoint, custom)
+        return RayExecutor(ray_address, workers, policy_name, checkpoint, custom, options)
     workers = workers or os.cpu_count() or 1
     if workers == 1:
         return InProcessExecutor(policy, custom)
-    return ProcessExecutor(workers, policy_name, checkpoint, custom)
+    return ProcessExecutor(workers, policy_name, checkpoint, custom, options)

@@ -28,7 +28,7 @@ from typing import Any, TextIO
 
 from benchmark.episode import POLICY_FAILURE_KINDS, failed_record, reference_key
 from benchmark.executors import EXECUTORS, RAY_MISSING, Executor, RunError, RunStopped, Task, WorkerDied, make_executor
-from benchmark.store import ConfigMismatchError, Reference, Store, config_hash
+from benchmark.store import ConfigMismatchError, Reference, ReferenceCache, Store, config_hash
 from benchmark.summary import CUSTOM_SPLIT, make_summary, write_summary
 from tasks.env import TaskSpec, plan_episode
 from tasks.families import FAMILY_IDS, SPLITS
@@ -43,6 +43,7 @@ WORKER_DIED_TWICE = "worker died twice"
 class RunOptions:
     policy: str
     checkpoint: str | None = None
+    policy_options: tuple[tuple[str, str], ...] = ()   # --policy-arg KEY=VALUE, in the order given
     families: tuple[str, ...] | None = None      # None: all five, or those the instruction file covers
     splits: tuple[str, ...] | None = None        # None: all three, or "custom" with `instructions`
     instances: int = 50
@@ -58,6 +59,7 @@ class RunOptions:
     output: str = "bar"                          # "bar" | "quiet" | "jsonl"
     command: str = ""
     runs_root: str = "runs"
+    reference_cache: str | None = "runs/references.sqlite"   # shared by runs; None: each run computes its own
 
 
 @dataclass(frozen=True)
@@ -106,6 +108,16 @@ def code_version() -> str:
     return f"{_version('langfold')}+src.{digest.hexdigest()[:12]}"
 
 
+def simulator_version() -> str:
+    """A hash of tasks/ (scenes, physics, oracle): what the oracle's rollouts depend on."""
+    import tasks
+
+    digest = hashlib.sha256()
+    for path in sorted(Path(tasks.__path__[0]).rglob("*.py")):
+        digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return f"{_version('langfold')}+tasks.{digest.hexdigest()[:12]}"
+
+
 def _version(package: str) -> str | None:
     try:
         return metadata.version(package)
@@ -152,19 +164,19 @@ def _check_numbers(options: RunOptions) -> None:
         raise RunError(RAY_MISSING)
 
 
-def load_checked_policy(name: str, checkpoint: str | None):
+def load_checked_policy(name: str, checkpoint: str | None, options: tuple[tuple[str, str], ...] = ()):
     """load_policy, with every failure turned into a RunError that names the policy and the file."""
     from policies.registry import PolicyLoadError, load_policy
 
     if checkpoint is not None and not Path(checkpoint).is_file():
         raise RunError(f"checkpoint {checkpoint!r} not found (policy {name!r})")
     try:
-        return load_policy(name, checkpoint)
+        return load_policy(name, checkpoint, dict(options))
     except PolicyLoadError as error:
         raise RunError(str(error)) from None
     except Exception as error:  # noqa: BLE001 - a corrupt checkpoint can raise anything from its loader
-        raise RunError(f"cannot load policy {name!r} from checkpoint {checkpoint!r}: "
-                       f"{type(error).__name__}: {error}") from None
+        source = f"from checkpoint {checkpoint!r}" if checkpoint is not None else f"with options {dict(options)}"
+        raise RunError(f"cannot load policy {name!r} {source}: {type(error).__name__}: {error}") from None
 
 
 def prepare(options: RunOptions) -> Prepared:
@@ -190,13 +202,14 @@ def prepare(options: RunOptions) -> Prepared:
         splits: tuple[str, ...] = (CUSTOM_SPLIT,)
     else:
         splits = _check_names(SPLITS if options.splits is None else tuple(options.splits), SPLITS, "split")
-    policy = load_checked_policy(options.policy, options.checkpoint)
+    policy = load_checked_policy(options.policy, options.checkpoint, options.policy_options)
 
     def file_entry(path: str | None) -> dict | None:
         return None if path is None else {"path": str(Path(path).resolve()), "sha256": _sha256(Path(path))}
 
     config = {
-        "policy": options.policy, "checkpoint": file_entry(options.checkpoint),
+        "policy": options.policy, "policy_options": dict(options.policy_options),
+        "checkpoint": file_entry(options.checkpoint),
         "families": list(families), "splits": list(splits), "instances": options.instances,
         "seed": options.seed, "mode": options.mode, "instructions": file_entry(options.instructions),
         "code_version": code_version(),
@@ -272,8 +285,10 @@ class Scheduler:
     an episode becomes ready when its reference lands. After a worker death the suspects run one at a
     time, and nothing else runs beside them, until they are cleared or recorded as failed."""
 
-    def __init__(self, prepared: Prepared, store: Store, executor: Executor, progress: _Progress):
+    def __init__(self, prepared: Prepared, store: Store, executor: Executor, progress: _Progress,
+                 cache: ReferenceCache | None = None):
         self.prepared, self.store, self.executor, self.progress = prepared, store, executor, progress
+        self.cache = cache
         self.tally = _Tally()
         self.references: dict[str, Reference] = {}
         self.waiting: dict[str, list[Job]] = {}
@@ -290,6 +305,10 @@ class Scheduler:
                 continue
             if job.reference_key not in self.waiting:
                 stored = self.store.get_reference(job.reference_key)
+                if stored is None and self.cache is not None:
+                    stored = self.cache.get(job.reference_key)
+                    if stored is not None:
+                        self.store.put_reference(job.reference_key, stored)
                 if stored is not None:
                     self.references[job.reference_key] = stored
                     self.ready.append(self._episode_task(job))
@@ -343,6 +362,8 @@ class Scheduler:
 
     def _reference_done(self, task: Task, reference: Reference) -> None:
         self.store.put_reference(task.key, reference)
+        if self.cache is not None:
+            self.cache.put(task.key, reference)
         self.references[task.key] = reference
         # Unlocked episodes go first: results land early, and in-process runs interleave ref/episode.
         self.ready.extendleft(self._episode_task(job) for job in reversed(self.waiting.pop(task.key)))
@@ -397,12 +418,17 @@ def run(options: RunOptions, stdout: TextIO | None = None, stderr: TextIO | None
         try:
             if pending:
                 executor = make_executor(options.executor, options.workers, options.policy, options.checkpoint,
-                                         prepared.policy, prepared.custom, options.ray_address)
+                                         prepared.policy, prepared.custom, options.ray_address,
+                                         options.policy_options)
+                cache = None if options.reference_cache is None else ReferenceCache(options.reference_cache,
+                                                                                       simulator_version())
                 try:
-                    scheduler = Scheduler(prepared, store, executor, progress)
+                    scheduler = Scheduler(prepared, store, executor, progress, cache)
                     scheduler.run(pending)
                 finally:
                     executor.close()
+                    if cache is not None:
+                        cache.close()
         finally:
             progress.close()
             if scheduler is not None and scheduler.tally.episodes:   # also after a crash or Ctrl-C
@@ -434,7 +460,8 @@ def scored(records: list[dict]) -> list[dict]:
     """What the summary counts: episodes whose plan gives the policy at least one move (an episode the
     oracle executes alone says nothing about the policy). Failed ones stay in, as non-successes; they are
     counted by failure category (the full reason of each is in the store)."""
-    return [{"family": r["family"], "split": r["split"], "success": r["success"], "iou_success": r["iou_success"],
+    return [{"family": r["family"], "split": r["split"], "success": r["success"],
+             "paper_success": r["paper_success"], "iou_success": r["iou_success"],
              "final_error_m": r["final_error_m"], "failure_reason": r["failure_category"]}
             for r in records if r["policy_moves_planned"] > 0]
 
@@ -473,7 +500,8 @@ def measure_policy_capacity(policy: Any, spec: TaskSpec, custom: tuple[Instructi
 def _write_summary(prepared: Prepared, records: list[dict], invocations: list[dict], stderr: TextIO) -> tuple[dict, Path]:
     options, policy = prepared.options, prepared.policy
     summary = make_summary(
-        policy=options.policy, checkpoint=options.checkpoint, demos=getattr(policy, "demos", None), mode=options.mode,
+        policy=options.policy, policy_options=dict(options.policy_options), privileged=bool(policy.privileged),
+        checkpoint=options.checkpoint, demos=getattr(policy, "demos", None), mode=options.mode,
         config_hash=prepared.config_hash, versions=prepared.versions, command=options.command,
         episodes=scored(records), capacity=_capacity(prepared, stderr), throughput=throughput(invocations),
         text_encoder=getattr(policy, "text_encoder", None), image_size=getattr(policy, "image_size", SceneConfig().image_size))
@@ -481,15 +509,18 @@ def _write_summary(prepared: Prepared, records: list[dict], invocations: list[di
 
 
 def format_results(prepared: Prepared, records: list[dict], summary: dict, computed: int, summary_path: Path) -> str:
-    lines = [f"run {prepared.run_dir}: {len(records)}/{len(prepared.jobs)} episodes, {computed} computed now"]
-    header = (f"{'family':<10}{'split':<21}{'episodes':>8}{'success':>9}  {'95% CI':<15}{'IoU>0.9':>8}"
+    rules = summary["rules"]
+    lines = [f"run {prepared.run_dir}: {len(records)}/{len(prepared.jobs)} episodes, {computed} computed now",
+             f"success: {rules['success']['name']} ({rules['success']['text']}); paper: {rules['paper']['text']}"]
+    header = (f"{'family':<10}{'split':<21}{'episodes':>8}{'success':>9}  {'95% CI':<15}{'paper':>8}{'IoU>0.9':>8}"
               f"{'error m':>9}{'failed':>7}")
     lines += [header, "-" * len(header)]
     for row in summary["rows"]:
         low, high = row["ci95"]
         error = "—" if row["mean_error_m"] is None else f"{row['mean_error_m']:.4f}"
         lines.append(f"{row['family']:<10}{row['split']:<21}{row['episodes']:>8}{100 * row['success_rate']:>8.1f}%  "
-                     f"[{100 * low:5.1f},{100 * high:5.1f}]  {100 * row['iou_success_rate']:>7.1f}%{error:>9}"
+                     f"[{100 * low:5.1f},{100 * high:5.1f}]  {100 * row['paper_success_rate']:>7.1f}%"
+                     f"{100 * row['iou_success_rate']:>7.1f}%{error:>9}"
                      f"{row['failed_episodes']:>7}")
         for reason, count in sorted(row["failure_reasons"].items()):
             lines.append(f"{'':<31}failed: {count} x {reason}")

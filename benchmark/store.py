@@ -233,6 +233,41 @@ class Store:
         self.close()
 
 
+class ReferenceCache:
+    """Oracle rollouts shared by every run on this machine (default ``runs/references.sqlite``).
+
+    A reference depends only on the initial state and the moves (its key says so) and on the simulator's
+    code: entries are stored under `simulator_version`, so a change to tasks/ invalidates them (they stay
+    in the file, unused). Several runs may read and write at once: WAL, and INSERT OR IGNORE of a
+    deterministic value, so a race between two writers stores the same bytes once.
+    """
+
+    def __init__(self, path: str | Path, simulator_version: str):
+        self.path = Path(path)
+        self.simulator_version = simulator_version
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._db = sqlite3.connect(self.path, isolation_level=None, timeout=60.0)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute('CREATE TABLE IF NOT EXISTS "references" (key TEXT NOT NULL, simulator TEXT NOT NULL, '
+                         'states BLOB NOT NULL, states_shape TEXT NOT NULL, failure TEXT, created_utc TEXT NOT NULL, '
+                         'PRIMARY KEY (key, simulator))')
+
+    def get(self, key: str) -> Reference | None:
+        row = self._db.execute('SELECT states, states_shape, failure FROM "references" WHERE key = ? AND simulator = ?',
+                               (key, self.simulator_version)).fetchone()
+        return None if row is None else Reference(list(_from_blob(row[0], row[1])), row[2])
+
+    def put(self, key: str, reference: Reference) -> None:
+        states = np.asarray(reference.states, dtype=np.float64)
+        blob, shape = _to_blob(states.reshape(0, 0, 3) if states.size == 0 else states)
+        with _Transaction(self._db):
+            self._db.execute('INSERT OR IGNORE INTO "references" VALUES (?, ?, ?, ?, ?, ?)',
+                             (key, self.simulator_version, blob, shape, reference.failure, _now()))
+
+    def close(self) -> None:
+        self._db.close()
+
+
 class _Transaction:
     """BEGIN IMMEDIATE ... COMMIT, rolled back on error (sqlite3's implicit transactions are off)."""
 

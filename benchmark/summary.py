@@ -5,13 +5,18 @@ Every evaluation run writes one ``summary.json`` into its run folder (via :func:
 aggregated from per-episode records by :func:`summary_rows`; :func:`make_summary` assembles and
 validates a whole summary.
 
-summary.json schema (version 1) — this docstring is the authoritative definition
+summary.json schema (version 2) — this docstring is the authoritative definition
 --------------------------------------------------------------------------------
 
 Top level (all keys required unless marked optional; extra keys are allowed and ignored)::
 
-    schema        int        1
+    schema        int        2
     policy        str        "oracle", "random", "ours", "ours-nograph", "cliport", "foldsformer", ...
+    policy_options {str: any} options given with --policy-arg (empty when none)
+    privileged    bool       the policy read the true simulator state (the oracle and the probe policies)
+    rules         {"success": rule, "paper": rule, "iou": rule}: the rules the three counts of a row use;
+                  each rule is {"name": str, "text": str, thresholds...} (tasks.metrics: MOVE_RULE,
+                  PAPER_RULE, IOU_RULE); tables print the rule text from here
     checkpoint    str|null   checkpoint file the policy was loaded from (null for oracle/random)
     demos         int|null   demonstrations per family the checkpoint was trained on
     mode          str        action mode of the harness, e.g. "picker"
@@ -30,10 +35,13 @@ Row::
     split             str    one of ROW_SPLITS: seen, unseen-instructions, unseen-tasks, custom
                              ("custom": a run with --instructions FILE, the user's own phrasings)
     episodes          int    >= 1, episodes counted in this cell (those whose plan gives the policy at least one move)
-    successes         int    episodes whose final mean particle error < 0.0125 m vs the oracle rollout
+    successes         int    episodes that pass rules.success (the headline rule)
     success_rate      float  successes / episodes
     ci95              [lo, hi]  Wilson 95% interval of success_rate (fractions)
-    iou_successes     int    episodes whose final cloth-mask IoU vs the oracle rollout > 0.9
+    paper_successes   int    episodes that pass rules.paper (final mean particle error < 0.0125 m)
+    paper_success_rate float paper_successes / episodes
+    paper_ci95        [lo, hi]  Wilson 95% interval of paper_success_rate
+    iou_successes     int    episodes that pass rules.iou (final cloth-mask IoU vs the oracle rollout > 0.9)
     iou_success_rate  float  iou_successes / episodes
     iou_ci95          [lo, hi]  Wilson 95% interval of iou_success_rate
     mean_error_m      float|null  mean final particle error over episodes that reported one
@@ -54,7 +62,7 @@ from typing import Any
 from benchmark.capacity import Capacity
 from benchmark.stats import wilson_interval
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 SUMMARY_FILENAME = "summary.json"
 
 FAMILIES: tuple[str, ...] = ("corner", "triangle", "half", "tshirt", "trousers")
@@ -69,7 +77,11 @@ class SummaryError(ValueError):
     """A summary.json (or a summary dict) does not follow the schema; the message names file and key."""
 
 
-_EPISODE_KEYS = ("family", "split", "success", "iou_success", "final_error_m", "failure_reason")
+_EPISODE_KEYS = ("family", "split", "success", "paper_success", "iou_success", "final_error_m", "failure_reason")
+_COUNTS = (("successes", "success_rate", "ci95", "success"),
+           ("paper_successes", "paper_success_rate", "paper_ci95", "paper_success"),
+           ("iou_successes", "iou_success_rate", "iou_ci95", "iou_success"))
+RULE_KEYS = ("success", "paper", "iou")
 
 
 def is_int(value: object) -> bool:
@@ -106,7 +118,7 @@ def summary_rows(episodes: Iterable[Mapping[str, Any]], known_failure_reasons: I
             raise ValueError(f"episode record {index}: unknown family {family!r}; expected one of {FAMILIES}")
         if split not in ROW_SPLITS:
             raise ValueError(f"episode record {index}: unknown split {split!r}; expected one of {ROW_SPLITS}")
-        for key in ("success", "iou_success"):
+        for key in ("success", "paper_success", "iou_success"):
             if not _is_bool(record[key]):
                 raise ValueError(f"episode record {index}: '{key}' must be a bool, got {record[key]!r}")
         error = record["final_error_m"]
@@ -124,24 +136,18 @@ def summary_rows(episodes: Iterable[Mapping[str, Any]], known_failure_reasons: I
             if not records:
                 continue
             n = len(records)
-            successes = sum(bool(r["success"]) for r in records)
-            iou_successes = sum(bool(r["iou_success"]) for r in records)
             errors = [float(r["final_error_m"]) for r in records if r["final_error_m"] is not None]
             reasons = dict.fromkeys(known, 0)
             for r in records:
                 if r["failure_reason"] is not None:
                     reasons[r["failure_reason"]] = reasons.get(r["failure_reason"], 0) + 1
+            row: dict[str, Any] = {"family": family, "split": split, "episodes": n}
+            for count_key, rate_key, ci_key, record_key in _COUNTS:
+                count = sum(bool(r[record_key]) for r in records)
+                row.update({count_key: count, rate_key: count / n, ci_key: list(wilson_interval(count, n))})
             rows.append(
                 {
-                    "family": family,
-                    "split": split,
-                    "episodes": n,
-                    "successes": successes,
-                    "success_rate": successes / n,
-                    "ci95": list(wilson_interval(successes, n)),
-                    "iou_successes": iou_successes,
-                    "iou_success_rate": iou_successes / n,
-                    "iou_ci95": list(wilson_interval(iou_successes, n)),
+                    **row,
                     "mean_error_m": sum(errors) / len(errors) if errors else None,
                     "failed_episodes": sum(r["failure_reason"] is not None for r in records),
                     "failure_reasons": reasons,
@@ -165,11 +171,17 @@ def make_summary(
     text_encoder: str | None = None,
     image_size: int | tuple[int, int] | None = None,
     known_failure_reasons: Iterable[str] = (),
+    rules: Mapping[str, Mapping[str, Any]] | None = None,
+    policy_options: Mapping[str, Any] | None = None,
+    privileged: bool = False,
 ) -> dict:
     """Assemble a schema-1 summary dict from per-episode records (rows via :func:`summary_rows`)."""
     summary: dict[str, Any] = {
         "schema": SCHEMA_VERSION,
         "policy": policy,
+        "policy_options": dict(policy_options or {}),
+        "privileged": bool(privileged),
+        "rules": {k: dict(v) for k, v in (rules or default_rules()).items()},
         "checkpoint": checkpoint,
         "demos": demos,
         "mode": mode,
@@ -186,6 +198,12 @@ def make_summary(
         summary["image_size"] = list(image_size) if isinstance(image_size, tuple) else image_size
     validate_summary(summary, "<make_summary>")
     return summary
+
+
+def default_rules() -> dict[str, dict]:
+    """The rules of tasks.metrics, in the form summaries record them."""
+    from tasks.metrics import IOU_RULE, MOVE_RULE, PAPER_RULE
+    return {"success": MOVE_RULE.describe(), "paper": dict(PAPER_RULE), "iou": dict(IOU_RULE)}
 
 
 class _Checker:
@@ -227,10 +245,7 @@ def _check_row(c: _Checker, row: Any, prefix: str) -> tuple[str, str]:
     c.check(split in ROW_SPLITS, prefix + "split", f"one of {ROW_SPLITS}", split)
     episodes = c.get(row, "episodes", prefix)
     c.check(is_int(episodes) and episodes >= 1, prefix + "episodes", "an integer >= 1", episodes)
-    for count_key, rate_key, ci_key in (
-        ("successes", "success_rate", "ci95"),
-        ("iou_successes", "iou_success_rate", "iou_ci95"),
-    ):
+    for count_key, rate_key, ci_key, _ in _COUNTS:
         count = c.get(row, count_key, prefix)
         c.check(is_int(count) and 0 <= count <= episodes, prefix + count_key, f"an integer in [0, {episodes}]", count)
         rate = c.get(row, rate_key, prefix)
@@ -284,6 +299,17 @@ def validate_summary(summary: Any, source: str | Path) -> None:
     c.check(schema == SCHEMA_VERSION and is_int(schema), "schema", f"schema version {SCHEMA_VERSION}", schema)
     policy = c.get(summary, "policy")
     c.check(isinstance(policy, str) and bool(policy), "policy", "a non-empty string", policy)
+    options = c.get(summary, "policy_options")
+    c.check(isinstance(options, Mapping), "policy_options", "an object", options)
+    privileged = c.get(summary, "privileged")
+    c.check(isinstance(privileged, bool), "privileged", "a bool", privileged)
+    rules = c.get(summary, "rules")
+    c.check(isinstance(rules, Mapping) and set(rules) == set(RULE_KEYS), "rules",
+            f"an object with the keys {', '.join(RULE_KEYS)}", rules)
+    for key in RULE_KEYS:
+        rule = rules[key]
+        c.check(isinstance(rule, Mapping) and isinstance(rule.get("name"), str) and isinstance(rule.get("text"), str),
+                f"rules.{key}", "an object with string 'name' and 'text'", rule)
     checkpoint = c.get(summary, "checkpoint")
     c.check(checkpoint is None or isinstance(checkpoint, str), "checkpoint", "a string or null", checkpoint)
     demos = c.get(summary, "demos")

@@ -1,14 +1,18 @@
 """Policies by name, imported lazily so that listing them never loads torch.
 
 Three ways to name a policy:
-- a built-in name: `oracle`, `random` (learned policies register here as they arrive);
+- a built-in name: `oracle`, `random`, the probes `noisy-oracle`, `noop`, `skip`, `mirror`, `offset`
+  (learned policies register here as they arrive);
 - a policy installed by another package under the entry-point group ``langfold.policies``;
 - an import path ``package.module:ClassName``.
 """
 from __future__ import annotations
 
 import importlib
+import inspect
+from collections.abc import Mapping
 from importlib import metadata
+from typing import Any
 
 from policies.base import Policy
 
@@ -16,6 +20,12 @@ ENTRY_POINT_GROUP = "langfold.policies"
 BUILTIN: dict[str, str] = {
     "oracle": "policies.oracle:OraclePolicy",
     "random": "policies.random_policy:RandomPolicy",
+    # Probes: checks of the benchmark itself (see policies/probes.py), not methods.
+    "noisy-oracle": "policies.probes:NoisyOracle",
+    "noop": "policies.probes:Noop",
+    "skip": "policies.probes:Skip",
+    "mirror": "policies.probes:Mirror",
+    "offset": "policies.probes:Offset",
 }
 LEARNED: frozenset[str] = frozenset()   # built-ins that need a checkpoint
 
@@ -55,15 +65,54 @@ def resolve(name: str) -> type:
                           f"or package.module:ClassName")
 
 
-def load_policy(name: str, checkpoint: str | None = None) -> Policy:
-    """Instantiates a policy; learned policies load their checkpoint here, before any episode runs."""
+def load_policy(name: str, checkpoint: str | None = None, options: Mapping[str, str] | None = None) -> Policy:
+    """Instantiates a policy; learned policies load their checkpoint here, before any episode runs.
+
+    `options` (from ``--policy-arg KEY=VALUE``) become keyword arguments of the policy's constructor,
+    each converted to the type of that argument's default; an unknown key is refused with the accepted ones.
+    """
     cls = resolve(name)
     if not (isinstance(cls, type) and issubclass(cls, Policy)):
         raise PolicyLoadError(f"{name!r} resolves to {cls!r}, which is not a langfold Policy subclass")
+    kwargs = _constructor_options(cls, name, dict(options or {}))
     if checkpoint is not None:
         if not hasattr(cls, "from_checkpoint"):
             raise PolicyLoadError(f"policy {name!r} takes no checkpoint, but --checkpoint {checkpoint} was given")
-        return cls.from_checkpoint(checkpoint)
+        return cls.from_checkpoint(checkpoint, **kwargs)
     if name in LEARNED:
         raise PolicyLoadError(f"policy {name!r} needs --checkpoint PATH")
-    return cls()
+    return cls(**kwargs)
+
+
+def policy_options(name: str) -> dict[str, Any]:
+    """The options a policy accepts, with their defaults (for `bench list` and error messages)."""
+    return {p.name: p.default for p in _option_parameters(resolve(name))}
+
+
+def _option_parameters(cls: type) -> list[inspect.Parameter]:
+    signature = inspect.signature(cls.__init__)
+    return [p for p in list(signature.parameters.values())[1:]
+            if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and p.default is not p.empty]
+
+
+def _constructor_options(cls: type, name: str, options: dict[str, str]) -> dict[str, Any]:
+    accepted = {p.name: p.default for p in _option_parameters(cls)}
+    unknown = sorted(set(options) - set(accepted))
+    if unknown:
+        listed = ", ".join(f"{k} (default {v!r})" for k, v in accepted.items()) or "none"
+        raise PolicyLoadError(f"policy {name!r} has no option {', '.join(map(repr, unknown))}; accepted: {listed}")
+    kwargs = {}
+    for key, text in options.items():
+        default = accepted[key]
+        kind = type(default) if default is not None else str
+        try:
+            if kind is bool:
+                if str(text).lower() not in ("true", "false", "1", "0"):
+                    raise ValueError("expected true or false")
+                kwargs[key] = str(text).lower() in ("true", "1")
+            else:
+                kwargs[key] = kind(text)
+        except (TypeError, ValueError) as error:
+            raise PolicyLoadError(f"policy {name!r} option {key}={text!r}: expected a {kind.__name__} "
+                                  f"({error})") from None
+    return kwargs

@@ -336,6 +336,13 @@ class KinovaArm:
                 f"at {np.round(centre[:2], 3).tolist()}, sides along yaw {self.base_yaw:.3f} rad, grip heights "
                 f"{_AREA_HEIGHTS[0]} .. {_AREA_HEIGHTS[1]} m above the base at {np.round(self.base_pos, 3).tolist()}")
 
+    def warm_start(self) -> np.ndarray:
+        """The IK warm start: part of the simulation's state, since it decides the next IK solution."""
+        return self._seed.copy()
+
+    def set_warm_start(self, seed: np.ndarray) -> None:
+        self._seed = np.array(seed, dtype=float)
+
     def reach(self, target_pos: np.ndarray) -> np.ndarray:
         """IK solution (rail + 6 joint angles, see ``JOINTS``) for the grip point at target_pos, gripper down.
 

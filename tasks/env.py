@@ -21,7 +21,8 @@ from tasks.camera import CameraInfo, cloth_mask, visible_point_cloud
 from tasks.cloth import ClothMesh, make_cloth
 from tasks.families import FAMILY_IDS, SPLITS, Move, SubTask, check_split, get_family, policy_acts
 from tasks.metrics import mean_particle_error
-from tasks.primitive import PickPlace, PrimitiveConfig, PrimitiveReport, UnstableSimulationError, check_stable, execute
+from tasks.primitive import (InvalidActionError, PickPlace, PrimitiveConfig, PrimitiveReport, UnstableSimulationError,
+                             check_stable, execute)
 from tasks.scene import MAX_ACTION_HEIGHT_M, MODES, WORKSPACE_HALF_M, Scene, SceneConfig
 
 STREAMS = {"eval": 0, "train": 1}
@@ -70,14 +71,21 @@ class PlannedStep:
 
 @dataclass
 class Observation:
+    """What a policy sees. No labels: the family, sub-task and step index stay inside the environment
+    (a privileged policy reads them from the environment it is given), so a learned policy can only
+    know what to do from the instruction text and the images."""
     depth: np.ndarray            # (H, W) float32, metres along the optical axis
     mask: np.ndarray             # (H, W) bool, cloth pixels
     points: np.ndarray           # (M, 3) visible cloth points in world metres, back-projected from depth
     camera: CameraInfo
     instruction: str
-    family: str
-    subtask: str
-    step: int                    # index of the move about to be executed
+
+
+@dataclass(frozen=True)
+class SimState:
+    """A saved simulator state (MuJoCo's full integration state plus the arm's IK warm start)."""
+    physics: np.ndarray
+    arm_seed: np.ndarray | None
 
 
 @dataclass
@@ -153,6 +161,7 @@ class FoldingEnv(dm_env.Environment):
         warnings_before = [w.number for w in self.scene.data.warning]
         for _ in range(SETTLE_AT_RESET_STEPS):
             mujoco.mj_step(self.scene.model, self.scene.data)
+        mujoco.mj_forward(self.scene.model, self.scene.data)   # see tasks.primitive.execute
         try:
             check_stable(self.scene.data, warnings_before)
         except UnstableSimulationError as error:
@@ -220,7 +229,10 @@ class FoldingEnv(dm_env.Environment):
 
     def oracle_action(self) -> PickPlace:
         """The scripted expert's action for the next move, from the true keypoint positions."""
-        move = self.plan[self._step].move
+        return self.action_for(self.plan[self._step].move)
+
+    def action_for(self, move: Move) -> PickPlace:
+        """The scripted action of any move of this family (not only the planned one) in the current state."""
         keypoints = self.keypoint_positions()
         pick, target = keypoints[move.pick], keypoints[move.target]
         place = pick + move.gamma * (target - pick)
@@ -231,13 +243,52 @@ class FoldingEnv(dm_env.Environment):
         pick[2], place[2] = max(pick[2], 0.0), max(place[2], 0.0)
         return PickPlace(pick, place)
 
+    # -- branching: what the oracle would have done from this very state -------------------------------
+    def save_state(self) -> SimState:
+        import mujoco
+        scene = self.scene
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        physics = np.empty(mujoco.mj_stateSize(scene.model, spec))
+        mujoco.mj_getState(scene.model, scene.data, physics, spec)
+        return SimState(physics, None if scene.arm is None else scene.arm.warm_start())
+
+    def restore_state(self, state: SimState) -> None:
+        """Puts the simulator back bit for bit: stepping on from here gives what it gave the first time."""
+        import mujoco
+        scene = self.scene
+        mujoco.mj_setState(scene.model, scene.data, state.physics, mujoco.mjtState.mjSTATE_INTEGRATION)
+        if scene.arm is not None:
+            scene.arm.set_warm_start(state.arm_seed)
+        mujoco.mj_forward(scene.model, scene.data)
+
+    def oracle_branch(self, state: SimState, moves: tuple[Move, ...]) -> tuple[np.ndarray | None, str | None]:
+        """The cloth after the oracle executes `moves` from `state`, and the failure if one occurred.
+
+        The environment is left in the state it had before the call; episode bookkeeping (step index,
+        history) is untouched. This is how a policy's move is scored against the oracle's move from
+        the very state the policy acted on (tasks.metrics.move_score).
+        """
+        current = self.save_state()
+        self.restore_state(state)
+        failure = None
+        try:
+            for move in moves:
+                execute(self.scene, self.action_for(move), self.family.lift_m, self._rest_lengths, self._edges,
+                        self.primitive_config)
+            positions = self.cloth_positions()
+        except (UnstableSimulationError, InvalidActionError) as error:
+            positions, failure = None, str(error)
+        finally:
+            self.restore_state(current)
+        return positions, failure
+
     def observation(self) -> Observation:
         scene = self.scene
         depth = scene.render_depth()
         mask = cloth_mask(depth, scene.table_depth)
         planned = self.current()
         return Observation(depth, mask, visible_point_cloud(scene.camera_info, depth, mask), scene.camera_info,
-                           planned.instruction, self.spec.family, planned.subtask.id, self._step)
+                           planned.instruction)
 
     def _reward(self) -> float:
         """Negative mean particle error against the reference after the same number of moves, if known."""

@@ -149,6 +149,26 @@ def _trousers_family() -> Family:
     return Family("trousers", "trousers", 0.15, (-40.0, 40.0), subtasks, sequence)
 
 
+_MIRROR_HALF = {"left": "right", "right": "left", "up": "down", "down": "up"}
+_MIRROR_SIDE = {"left_sleeve": "right_sleeve", "right_sleeve": "left_sleeve",
+                "left_fold": "right_fold", "right_fold": "left_fold"}
+
+
+def mirrored_subtask(family: str, subtask: str) -> str:
+    """The sub-task of the same family that mirrors `subtask`: the diagonally opposite corner, the other
+    diagonal pair, the opposite half, the other sleeve or leg (the `mirror` probe policy performs it)."""
+    if family == "corner":
+        return OPPOSITE_CORNER[subtask]
+    if family == "triangle":
+        first, second = subtask.split("__")
+        return f"{OPPOSITE_CORNER[first]}__{OPPOSITE_CORNER[second]}"
+    if family == "half":
+        return _MIRROR_HALF[subtask]
+    if subtask in _MIRROR_SIDE:
+        return _MIRROR_SIDE[subtask]
+    raise ValueError(f"sub-task {subtask!r} of {family!r} has no mirror (the oracle always performs it)")
+
+
 FAMILIES: dict[str, Family] = {f.id: f for f in (
     _corner_family(), _triangle_family(), _half_family(), _tshirt_family(), _trousers_family())}
 

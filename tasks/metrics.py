@@ -1,16 +1,33 @@
-"""Success metrics: mean particle error and top-down mask IoU against the oracle's reference rollout.
+"""Success rules and the physical measures behind them.
 
-The rule (also in the README): an episode is scored on its FINAL cloth state only, and only if the
-policy executed at least one move. It succeeds when the mean distance between corresponding vertices of
-the achieved cloth and of the oracle's own rollout from the same initial state is below 0.0125 m
-(twice SoftGym's particle radius, as in the paper). The mask IoU of the two top-down silhouettes is
-reported beside it, with success at IoU > 0.9 (the paper's real-robot metric).
+Two rules score an episode; both are written into every summary.json (name, thresholds, text), and the
+tables read them from there.
+
+``move`` (the headline rule, validated by the probe policies of `bench validate`): every move the policy
+executed is compared with the oracle's move from the very state the policy acted on (the simulator state
+is saved and the oracle's move run on a branch). The vertices that the oracle's move displaces by more
+than `MOVE_RULE.moved_min_m` are the ones the move is meant to move; the move succeeds when their mean
+distance from the oracle's result is below `moved_error_m` and the mean distance of all the other vertices
+is below `rest_error_m`. The episode succeeds when the policy executed at least one move, nothing failed
+and every policy move succeeded. Scoring each move from its own start state keeps the error of one move
+from growing through the later moves (a 3 mm error in a towel's first diagonal fold became 20 mm after
+the second, measured), and scoring the moved part keeps a move that folds a small corner from passing by
+doing nothing.
+
+``paper`` (the paper's rule, kept so our numbers compare with its tables): the mean distance between
+corresponding vertices of the FINAL cloth and of the oracle's own rollout from the same initial state is
+below 0.0125 m (twice SoftGym's particle radius), only if the policy executed at least one move.
+
+The top-down mask IoU of the final cloth against the oracle's rollout is reported beside them, with
+success at IoU > 0.9 (the paper's real-robot metric).
 """
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
+
 import numpy as np
 
-SUCCESS_ERROR_M = 0.0125
+SUCCESS_ERROR_M = 0.0125   # the paper's rule: final mean particle error
 SUCCESS_IOU = 0.9
 MASK_RESOLUTION_M = 0.002
 MASK_HALF_EXTENT_M = 0.40
@@ -22,6 +39,51 @@ def mean_particle_error(achieved: np.ndarray, reference: np.ndarray) -> float:
     if achieved.shape != reference.shape:
         raise ValueError(f"cloth states differ in shape: {achieved.shape} vs {reference.shape}")
     return float(np.linalg.norm(achieved - reference, axis=1).mean())
+
+
+@dataclass(frozen=True)
+class MoveRule:
+    """Thresholds of the headline rule (see the module docstring); changing one renames the rule."""
+    name: str = "counterfactual-move-v1"
+    moved_min_m: float = 0.01       # displaced more than this by the oracle's move: meant to move
+    moved_error_m: float = 0.0125   # mean distance of those vertices from the oracle's result
+    rest_error_m: float = 0.0125    # mean distance of every other vertex from the oracle's result
+
+    def describe(self) -> dict:
+        return {**asdict(self), "text": (
+            f"each policy move vs the oracle's move from the same state: mean error of the vertices the "
+            f"oracle moves > {1000 * self.moved_min_m:g} mm below {1000 * self.moved_error_m:g} mm, of the "
+            f"others below {1000 * self.rest_error_m:g} mm; every policy move must pass")}
+
+
+MOVE_RULE = MoveRule()
+PAPER_RULE = {"name": "paper-final", "final_error_m": SUCCESS_ERROR_M,
+              "text": f"final mean particle error vs the oracle's full rollout below {1000 * SUCCESS_ERROR_M:g} mm"}
+IOU_RULE = {"name": "iou-final", "iou": SUCCESS_IOU,
+            "text": f"final top-down mask IoU vs the oracle's full rollout above {SUCCESS_IOU:g}"}
+
+
+@dataclass(frozen=True)
+class MoveScore:
+    moved_vertices: int
+    moved_error_m: float
+    rest_error_m: float
+    success: bool
+
+
+def move_score(before: np.ndarray, achieved: np.ndarray, oracle_after: np.ndarray,
+               rule: MoveRule = MOVE_RULE) -> MoveScore:
+    """Scores one move: `achieved` (the policy's result) against `oracle_after` (the oracle's result from
+    the same state `before`); all (N, 3) vertex positions in metres."""
+    before, achieved, oracle_after = (np.asarray(a, dtype=np.float64) for a in (before, achieved, oracle_after))
+    if not before.shape == achieved.shape == oracle_after.shape:
+        raise ValueError(f"cloth states differ in shape: {before.shape}, {achieved.shape}, {oracle_after.shape}")
+    meant = np.linalg.norm(oracle_after - before, axis=1) > rule.moved_min_m
+    error = np.linalg.norm(achieved - oracle_after, axis=1)
+    moved_error = float(error[meant].mean()) if meant.any() else 0.0
+    rest_error = float(error[~meant].mean()) if (~meant).any() else 0.0
+    ok = bool(meant.any()) and moved_error < rule.moved_error_m and rest_error < rule.rest_error_m
+    return MoveScore(int(meant.sum()), moved_error, rest_error, ok)
 
 
 def top_down_mask(vertices: np.ndarray, triangles: np.ndarray,

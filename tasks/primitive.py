@@ -51,6 +51,7 @@ class PickPlace:
 @dataclass(frozen=True)
 class PrimitiveConfig:
     grasp_threshold_m: float = 0.02
+    grasp_radius_m: float = 0.0        # pinch every vertex within this distance of the grasped one
     carry_speed_m_s: float = 0.5        # mean speed along the arc; 0.8 is 30 % faster but overstretches (39 %) a triangle fold
     min_carry_s: float = 0.35
     place_clearance_m: float = 0.006    # lower the grasped vertex onto, not into, the layer beneath
@@ -129,9 +130,7 @@ def execute(scene: Scene, action: PickPlace, default_lift_m: float, rest_lengths
     velocity /= model.opt.timestep
 
     _move_gripper(scene, start, np.zeros(3), teleport=True)
-    model.eq_obj2id[scene.grasp_eq_id] = scene.vertex_body_ids[vertex]
-    model.eq_data[scene.grasp_eq_id, :6] = 0.0   # anchor at the gripper origin, not the compile-time one
-    data.eq_active[scene.grasp_eq_id] = 1
+    _close_fingers(scene, positions, vertex, config.grasp_radius_m)
 
     sim_steps = 0
     max_strain = 0.0
@@ -149,7 +148,7 @@ def execute(scene: Scene, action: PickPlace, default_lift_m: float, rest_lengths
         mujoco.mj_step(model, data)
         sim_steps += 1
     check_stable(data, warnings_before)
-    data.eq_active[scene.grasp_eq_id] = 0
+    data.eq_active[scene.grasp_eq_ids] = 0
 
     settle_steps, quiet = 0, 0
     dof = model.body_dofadr[scene.vertex_body_ids][:, None] + np.arange(3)
@@ -165,8 +164,33 @@ def execute(scene: Scene, action: PickPlace, default_lift_m: float, rest_lengths
     check_stable(data, warnings_before)
     if scene.arm is not None:
         scene.arm.home(data)
-        mujoco.mj_forward(model, data)
+    # After mj_step the positions MuJoCo reports lag the state by one step; a forward pass makes what the
+    # oracle and the metrics read a function of the state alone, so a restored state reads the same.
+    mujoco.mj_forward(model, data)
     return PrimitiveReport(vertex, sim_steps + settle_steps, settle_steps, time.perf_counter() - started, max_strain)
+
+
+def _close_fingers(scene: Scene, positions: np.ndarray, vertex: int, radius_m: float) -> None:
+    """Pinches the cloth: the grasped vertex and every vertex within `radius_m` of it (all layers of a
+    stack there) are held at their current offsets from the gripper, as a parallel gripper's pads hold a
+    patch. One held vertex lets the cloth pivot about it: a two-layer flap hung from one vertex turned
+    and crumpled in a triangle fold."""
+    import mujoco
+
+    model, data = scene.model, scene.data
+    mujoco.mj_kinematics(model, data)   # the gripper was just moved: bring its pose up to date
+    distance = np.linalg.norm(positions - positions[vertex], axis=1)
+    patch = [vertex] + [int(v) for v in np.argsort(distance, kind="stable")
+                        if v != vertex and distance[v] <= radius_m][:len(scene.grasp_eq_ids) - 1]
+    grip_pos = data.xpos[scene.gripper_body_id]
+    grip_rot = data.xmat[scene.gripper_body_id].reshape(3, 3)
+    for eq_id, v in zip(scene.grasp_eq_ids, patch):
+        model.eq_obj2id[eq_id] = scene.vertex_body_ids[v]
+        # Anchors: the vertex's offset in the gripper's frame, and the vertex body's origin (data[3:6]);
+        # never the compile-time ones, which would pull the vertex somewhere else.
+        model.eq_data[eq_id, :3] = grip_rot.T @ (positions[v] - grip_pos)
+        model.eq_data[eq_id, 3:6] = 0.0
+        data.eq_active[eq_id] = 1
 
 
 def _stack_top(positions: np.ndarray, point: np.ndarray, radius_m: float) -> float:

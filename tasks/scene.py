@@ -16,6 +16,7 @@ MODES = ("arm", "picker")
 ROBOT_GEOM_GROUP = 3        # hidden in observations: the policy sees cloth and table only
 WORKSPACE_HALF_M = 0.36     # actions must stay within |x|, |y| <= this (the camera's view of the table)
 MAX_ACTION_HEIGHT_M = 0.30
+GRASP_SLOTS = 16            # the most cloth vertices one grasp can pinch (tasks.primitive)
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,7 @@ class SceneConfig:
     timestep_s: float = 0.005
     solver_iterations: int = 50
     solver_tolerance: float = 1e-5   # MuJoCo's 1e-8 costs 20 % more time with the same folds
+    table_friction: float = 1.0      # MuJoCo takes the larger of two geoms' coefficients: cloth on table
     material: ClothMaterial = field(default_factory=ClothMaterial)
 
     def camera(self) -> CameraInfo:
@@ -74,7 +76,8 @@ class Scene:
                        rgb1=[0.55, 0.5, 0.45], rgb2=[0.5, 0.45, 0.4])
         root.asset.add("material", name="table", texture="grid", texrepeat=[8, 8])
         root.worldbody.add("light", pos=[0.3, -0.3, 1.5], dir=[-0.2, 0.2, -1], castshadow=False)
-        root.worldbody.add("geom", name="table", type="plane", size=[0.6, 0.6, 0.01], material="table")
+        root.worldbody.add("geom", name="table", type="plane", size=[0.6, 0.6, 0.01], material="table",
+                           friction=[config.table_friction, 0.005, 0.0001])
         root.worldbody.add("camera", name="top", pos=list(self.camera_info.position),
                            xyaxes=[1, 0, 0, 0, 1, 0], fovy=config.camera_fovy_deg)
         # Diagonally opposite the arm, so the robot does not hide the cloth in pictures for people.
@@ -106,9 +109,11 @@ class Scene:
                 if geom.name != "table" and geom.parent is not root.worldbody:
                     geom.group = ROBOT_GEOM_GROUP
             gripper_name = KinovaArm.GRIP_BODY
-        # A stiff connect (time constant = 2 steps): the default one lets the grasped vertex lag ~1 cm.
-        root.equality.add("connect", name="grasp", body1=gripper_name, body2="cloth_0", anchor=[0, 0, 0],
-                          active=False, solref=[2 * config.timestep_s, 1.0])
+        # The fingers: one stiff connect per pinched vertex (time constant = 2 steps: the default one lets
+        # a grasped vertex lag ~1 cm). Slot 0 holds the vertex nearest the pick point.
+        for slot in range(GRASP_SLOTS):
+            root.equality.add("connect", name=f"grasp_{slot}", body1=gripper_name, body2="cloth_0",
+                              anchor=[0, 0, 0], active=False, solref=[2 * config.timestep_s, 1.0])
 
         self.mjcf_root = root
         self.model = mujoco.MjModel.from_xml_string(root.to_xml_string(), assets=root.get_assets())
@@ -117,7 +122,9 @@ class Scene:
         self.flex_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_FLEX, "cloth")
         start, count = m.flex_vertadr[self.flex_id], m.flex_vertnum[self.flex_id]
         self.vertex_body_ids = m.flex_vertbodyid[start:start + count].copy()
-        self.grasp_eq_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, "grasp")
+        self.grasp_eq_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, f"grasp_{slot}")
+                                      for slot in range(GRASP_SLOTS)])
+        self.grasp_eq_id = int(self.grasp_eq_ids[0])
         self.gripper_body_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, gripper_name)
         self.mocap_id = int(m.body_mocapid[self.gripper_body_id]) if mode == "picker" else -1
         self.table_depth = config.camera_height_m

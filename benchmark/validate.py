@@ -1,0 +1,137 @@
+"""`bench validate`: run the probe policies (policies/probes.py) and show that the success rule is valid.
+
+A benchmark's score is only worth something if a near-perfect policy passes and a wrong one fails.
+Each probe has a target success rate per (family, split) cell; `bench validate` runs every probe over
+the chosen families and splits, in arm mode by default, and writes ``validity.md`` / ``validity.tex``
+into the report folder: per probe and cell, the successes under the headline rule and under the paper's
+rule, with Wilson 95 % intervals, whether the target is met, and the command and time it took.
+
+The probe runs are ordinary `bench run` folders under ``<runs-root>/validate/`` (resumable), and they
+share their oracle references through the runs' reference cache.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import TextIO
+
+from benchmark.render import Table, render_latex, render_markdown
+from benchmark.runner import RunOptions, run
+from benchmark.stats import wilson_interval
+
+
+@dataclass(frozen=True)
+class Probe:
+    policy: str
+    options: tuple[tuple[str, str], ...]
+    instances: int           # per cell, the issue's protocol
+    minimum: float | None    # success rate that every cell must reach ...
+    maximum: float | None    # ... or must not exceed
+
+    @property
+    def label(self) -> str:
+        return self.policy + "".join(f" {k}={v}" for k, v in self.options)
+
+    @property
+    def target(self) -> str:
+        return f">= {100 * self.minimum:g} %" if self.minimum is not None else f"<= {100 * self.maximum:g} %"
+
+    def meets(self, rate: float) -> bool:
+        return (self.minimum is None or rate >= self.minimum) and (self.maximum is None or rate <= self.maximum)
+
+
+PROBES: tuple[Probe, ...] = (
+    Probe("noisy-oracle", (("sigma_mm", "1.5"),), 20, 0.95, None),
+    Probe("noisy-oracle", (("sigma_mm", "3"),), 50, 0.90, None),
+    Probe("noop", (), 20, None, 0.02),
+    Probe("skip", (), 20, None, 0.02),
+    Probe("mirror", (), 20, None, 0.02),
+    Probe("offset", (("offset_mm", "30"),), 20, None, 0.10),
+)
+
+
+@dataclass(frozen=True)
+class ValidateOptions:
+    families: tuple[str, ...] | None = None
+    splits: tuple[str, ...] | None = None
+    mode: str = "arm"
+    instances: int | None = None        # None: each probe's own count (PROBES)
+    workers: int | None = None
+    runs_root: str = "runs"
+    out: str = "reports"
+    command: str = ""
+
+
+def validate(options: ValidateOptions, stdout: TextIO) -> tuple[bool, list[Path]]:
+    """Runs every probe (resuming finished episodes), writes the validity table; True when all targets hold."""
+    results = []
+    started = time.perf_counter()
+    for probe in PROBES:
+        instances = options.instances or probe.instances
+        folder = Path(options.runs_root) / "validate" / f"{probe.label.replace(' ', '_').replace('=', '')}-{options.mode}-{instances}"
+        run_options = RunOptions(
+            policy=probe.policy, policy_options=probe.options, families=options.families, splits=options.splits,
+            instances=instances, mode=options.mode, workers=options.workers, out=str(folder), output="quiet",
+            command=options.command, runs_root=options.runs_root,
+            reference_cache=str(Path(options.runs_root) / "references.sqlite"))
+        tic = time.perf_counter()
+        result = run(run_options, stdout=_Null(), stderr=_Null())
+        stdout.write(f"{probe.label}: {result.total} episodes ({result.computed} computed now, "
+                     f"{time.perf_counter() - tic:.0f} s) in {folder}\n")
+        results.append((probe, result.summary, folder))
+    elapsed = time.perf_counter() - started
+    tables, all_met = validity_tables(results, options, elapsed)
+    out = Path(options.out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / "validity.md", out / "validity.tex"]
+    paths[0].write_text(render_markdown(tables) + f"\nProduced by: `{options.command}`\n", encoding="utf-8")
+    paths[1].write_text(render_latex(tables), encoding="utf-8")
+    stdout.write(render_markdown(tables[:1]) + "\n")
+    stdout.write(("all targets met" if all_met else "some targets NOT met") + f"; wrote {paths[0]} and {paths[1]}\n")
+    return all_met, paths
+
+
+def validity_tables(results: list[tuple[Probe, dict, Path]], options: ValidateOptions,
+                    elapsed_s: float) -> tuple[list[Table], bool]:
+    """The validity table (headline rule, target met per cell) and the paper rule's counterpart."""
+    header = ["Probe", "Target", "Family", "Split", "Success (headline rule)", "Met", "Paper's rule", "Met"]
+    rows, all_met, breaks = [], True, set()
+    for probe, summary, _ in results:
+        if rows:
+            breaks.add(len(rows))
+        for row in summary["rows"]:
+            met = probe.meets(row["success_rate"])
+            paper_met = probe.meets(row["paper_success_rate"])
+            all_met &= met
+            rows.append([probe.label, probe.target, row["family"], row["split"],
+                         _cell(row["successes"], row["episodes"]), "yes" if met else "NO",
+                         _cell(row["paper_successes"], row["episodes"]), "yes" if paper_met else "no"])
+    rules = results[0][1]["rules"] if results else {}
+    wall = sum(summary["throughput"]["wall_s"] for _, summary, _ in results)
+    notes = [
+        f"Headline rule `{rules.get('success', {}).get('name', '?')}`: {rules.get('success', {}).get('text', '?')}.",
+        f"Paper's rule `{rules.get('paper', {}).get('name', '?')}`: {rules.get('paper', {}).get('text', '?')}.",
+        "Cells: success rate (successes/episodes, Wilson 95% CI in %). Probes are checks of the benchmark "
+        "(policies/probes.py), not methods; all but noop read the true simulator state.",
+        f"Mode {options.mode}; simulation time of the probe runs {wall / 60:.1f} min (sum of their invocations), "
+        f"this command {elapsed_s / 60:.1f} min.",
+        "Runs: " + "; ".join(f"{probe.label} -> `{folder}` (config {summary['config_hash'][:8]})"
+                             for probe, summary, folder in results) + ".",
+    ]
+    table = Table("Validity of the success rule: probe policies against their targets", header, rows, notes,
+                  breaks, wide=True)
+    return [table], all_met
+
+
+def _cell(successes: int, episodes: int) -> str:
+    low, high = wilson_interval(successes, episodes)
+    return f"{100 * successes / episodes:.1f}% ({successes}/{episodes}, CI {100 * low:.1f}–{100 * high:.1f})"
+
+
+class _Null:
+    def write(self, text: str) -> int:
+        return len(text)
+
+    def flush(self) -> None:
+        pass

@@ -1,0 +1,122 @@
+"""Probe policies: checks of the benchmark, not methods.
+
+Each probe has a known right answer, and `bench validate` runs them all to show that the success rule
+tells a good fold from a bad one:
+
+- `noisy-oracle` (sigma_mm): the oracle's action plus Gaussian xy noise on pick and place. A perfect
+  heatmap policy is off by up to half a pixel (about 1.6 mm at 224 px) by rounding alone, so a valid rule
+  passes this at 1.5 mm and 3 mm.
+- `noop`: grasps the empty table every move, so nothing moves. Must fail.
+- `skip` (move): the oracle, except one of its policy moves (the `move`-th, from 0), which does nothing.
+  Must fail: an episode is only done when every instructed sub-task is.
+- `mirror`: performs the mirrored sub-task of the same family instead of the instructed one (the
+  diagonally opposite corner, the other diagonal pair, the opposite half, the other sleeve or leg). Must
+  fail: a policy that ignores the instruction is not folding as told.
+- `offset` (offset_mm): the oracle's pick, placed `offset_mm` away in a random direction. Must fail: a fold
+  3 cm off is a different fold.
+
+All but `noop` read the true cloth state (they are the oracle perturbed) and declare themselves
+privileged, which summaries and tables mark.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from policies.base import Policy, PolicyOutput, episode_rng
+from tasks.families import mirrored_subtask
+from tasks.primitive import PickPlace
+from tasks.scene import WORKSPACE_HALF_M
+
+def empty_table_action(cloth_points: np.ndarray) -> PickPlace:
+    """A pick-and-place on the bare table: the workspace corner farthest from the visible cloth."""
+    corners = np.array([[x, y, 0.0] for x in (-1.0, 1.0) for y in (-1.0, 1.0)])
+    corners[:, :2] *= WORKSPACE_HALF_M - 0.01
+    if len(cloth_points):
+        distance = np.linalg.norm(corners[:, None, :2] - np.asarray(cloth_points)[None, :, :2], axis=2).min(axis=1)
+        corner = corners[int(np.argmax(distance))]
+    else:
+        corner = corners[0]
+    return PickPlace(corner.copy(), corner.copy())
+
+
+def _is_last_move(env) -> float:
+    planned = env.current()
+    return 1.0 if planned.move_index == len(planned.subtask.moves) - 1 else 0.0
+
+
+class NoisyOracle(Policy):
+    name = "noisy-oracle"
+    privileged = True
+
+    def __init__(self, sigma_mm: float = 3.0):
+        if not (np.isfinite(sigma_mm) and sigma_mm >= 0):
+            raise ValueError(f"sigma_mm must be a number >= 0, got {sigma_mm}")
+        self.sigma_m = sigma_mm / 1000.0
+        self._rng = episode_rng(0)
+
+    def reset(self, seed: int) -> None:
+        self._rng = episode_rng(seed)
+
+    def act(self, observation, env=None) -> PolicyOutput:
+        action = env.oracle_action()
+        noise = np.zeros((2, 3))
+        noise[:, :2] = self._rng.normal(0.0, self.sigma_m, (2, 2))
+        return PolicyOutput(PickPlace(action.pick + noise[0], action.place + noise[1]), done=_is_last_move(env))
+
+
+class Noop(Policy):
+    name = "noop"
+
+    def act(self, observation, env=None) -> PolicyOutput:
+        return PolicyOutput(empty_table_action(observation.points), done=1.0)
+
+
+class Skip(Policy):
+    name = "skip"
+    privileged = True
+
+    def __init__(self, move: int = 0):
+        if move < 0:
+            raise ValueError(f"move must be >= 0, got {move}")
+        self.move = move
+        self._calls = 0
+
+    def reset(self, seed: int) -> None:
+        self._calls = 0
+
+    def act(self, observation, env=None) -> PolicyOutput:
+        call, self._calls = self._calls, self._calls + 1
+        if call == self.move:
+            return PolicyOutput(empty_table_action(observation.points), done=_is_last_move(env))
+        return PolicyOutput(env.oracle_action(), done=_is_last_move(env))
+
+
+class Mirror(Policy):
+    name = "mirror"
+    privileged = True
+
+    def act(self, observation, env=None) -> PolicyOutput:
+        planned = env.current()
+        other = env.family.subtasks[mirrored_subtask(env.spec.family, planned.subtask.id)]
+        return PolicyOutput(env.action_for(other.moves[planned.move_index]), done=_is_last_move(env))
+
+
+class Offset(Policy):
+    name = "offset"
+    privileged = True
+
+    def __init__(self, offset_mm: float = 30.0):
+        if not (np.isfinite(offset_mm) and offset_mm >= 0):
+            raise ValueError(f"offset_mm must be a number >= 0, got {offset_mm}")
+        self.offset_m = offset_mm / 1000.0
+        self._rng = episode_rng(0)
+
+    def reset(self, seed: int) -> None:
+        self._rng = episode_rng(seed)
+
+    def act(self, observation, env=None) -> PolicyOutput:
+        action = env.oracle_action()
+        angle = self._rng.uniform(0.0, 2.0 * np.pi)
+        place = action.place + self.offset_m * np.array([np.cos(angle), np.sin(angle), 0.0])
+        place[:2] = np.clip(place[:2], -WORKSPACE_HALF_M, WORKSPACE_HALF_M)
+        return PolicyOutput(PickPlace(action.pick, place), done=_is_last_move(env))
