@@ -71,8 +71,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local one)")
     run.add_argument("--out", default=None, help="run folder (default runs/<policy>-<mode>-<hash8>)")
     run.add_argument("--record", type=int, default=0, metavar="K", help="GIFs of the first K episodes in <run>/videos")
-    run.add_argument("--reference-cache", default="runs/references.sqlite",
-                     help="oracle rollouts shared between runs (default runs/references.sqlite; 'none': per run)")
+    run.add_argument("--reference-cache", default="",
+                     help="SQLite file of oracle rollouts shared between runs (default: references.sqlite beside "
+                          "the run folder; 'none': computed per run)")
     run.add_argument("--max-failures", type=int, default=50, help="stop after this many policy failures (default 50)")
     verbosity = run.add_mutually_exclusive_group()
     verbosity.add_argument("--quiet", action="store_true", help="print only the final summary")

@@ -37,6 +37,7 @@ from tasks.scene import SceneConfig   # episodes run in the default scene; its d
 from tasks.scene import MODES
 
 WORKER_DIED_TWICE = "worker died twice"
+REFERENCE_CACHE_FILENAME = "references.sqlite"
 
 
 @dataclass(frozen=True)
@@ -59,7 +60,9 @@ class RunOptions:
     output: str = "bar"                          # "bar" | "quiet" | "jsonl"
     command: str = ""
     runs_root: str = "runs"
-    reference_cache: str | None = "runs/references.sqlite"   # shared by runs; None: each run computes its own
+    # Oracle rollouts shared between runs: "" (default) puts them beside the run folder, in
+    # <parent of the run folder>/references.sqlite, so runs under one folder share them; None: none.
+    reference_cache: str | None = ""
 
 
 @dataclass(frozen=True)
@@ -420,8 +423,10 @@ def run(options: RunOptions, stdout: TextIO | None = None, stderr: TextIO | None
                 executor = make_executor(options.executor, options.workers, options.policy, options.checkpoint,
                                          prepared.policy, prepared.custom, options.ray_address,
                                          options.policy_options)
-                cache = None if options.reference_cache is None else ReferenceCache(options.reference_cache,
-                                                                                       simulator_version())
+                cache = None
+                if options.reference_cache is not None:
+                    path = options.reference_cache or prepared.run_dir.parent / REFERENCE_CACHE_FILENAME
+                    cache = ReferenceCache(path, simulator_version())
                 try:
                     scheduler = Scheduler(prepared, store, executor, progress, cache)
                     scheduler.run(pending)

@@ -73,8 +73,7 @@ def validate(options: ValidateOptions, stdout: TextIO) -> tuple[bool, list[Path]
         run_options = RunOptions(
             policy=probe.policy, policy_options=probe.options, families=options.families, splits=options.splits,
             instances=instances, mode=options.mode, workers=options.workers, out=str(folder), output="quiet",
-            command=options.command, runs_root=options.runs_root,
-            reference_cache=str(Path(options.runs_root) / "references.sqlite"))
+            command=options.command, runs_root=options.runs_root)
         tic = time.perf_counter()
         result = run(run_options, stdout=_Null(), stderr=_Null())
         stdout.write(f"{probe.label}: {result.total} episodes ({result.computed} computed now, "

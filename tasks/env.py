@@ -28,6 +28,7 @@ from tasks.scene import MAX_ACTION_HEIGHT_M, MODES, WORKSPACE_HALF_M, Scene, Sce
 STREAMS = {"eval": 0, "train": 1}
 SETTLE_AT_RESET_STEPS = 60     # let the cloth come to rest on the table before the first observation
 TRAIN_SHIFT_M = 0.02
+PLACE_MARGIN_M = 0.015       # the oracle stops this short of a target it would put a keypoint exactly on
 
 
 @dataclass(frozen=True)
@@ -236,6 +237,12 @@ class FoldingEnv(dm_env.Environment):
         keypoints = self.keypoint_positions()
         pick, target = keypoints[move.pick], keypoints[move.target]
         place = pick + move.gamma * (target - pick)
+        if move.gamma == 1.0:
+            # Onto, not over, the edge: a keypoint put exactly on another edge's keypoint lies on a cliff
+            # (2 mm beyond the stack's corner a towel's flap slid off it and the fold moved 18 mm).
+            horizontal = np.linalg.norm((target - pick)[:2])
+            if horizontal > 2 * PLACE_MARGIN_M:
+                place[:2] -= PLACE_MARGIN_M * (target - pick)[:2] / horizontal
         place[2] = target[2]
         # A vertex pressed into the soft table contact can sit a fraction of a millimetre below z = 0:
         # the oracle, like a camera, sees it on the table top.

@@ -30,7 +30,7 @@ class PickPlace:
     """One action: grasp the cloth at `pick`, put that point down at `place` (world metres)."""
     pick: np.ndarray
     place: np.ndarray
-    lift_m: float | None = None   # apex height of the carry above the start; None = the family's default
+    lift_m: float | None = None   # apex of the carry above the straight rise; None: half the fold distance
 
     def validated(self) -> "PickPlace":
         pick = np.asarray(self.pick, dtype=np.float64).reshape(-1)
@@ -55,7 +55,7 @@ class PrimitiveConfig:
     carry_speed_m_s: float = 0.5        # mean speed along the arc; 0.8 is 30 % faster but overstretches (39 %) a triangle fold
     min_carry_s: float = 0.35
     place_clearance_m: float = 0.006    # lower the grasped vertex onto, not into, the layer beneath
-    max_auto_lift_m: float = 0.15       # higher lifts descend so fast that layers pass through (REFERENCE 6)
+    min_lift_m: float = 0.03            # the apex of a very short carry (the default apex is the fold radius)
     stack_radius_m: float = 0.02        # the cloth within this distance (top-down) of the place point is "beneath"
     hold_steps: int = 10                # let the cloth follow before opening
     settle_speed_m_s: float = 0.03      # at rest once every vertex is slower than this ...
@@ -77,12 +77,29 @@ def _min_jerk(s: np.ndarray) -> np.ndarray:
 
 
 def carry_path(start: np.ndarray, end: np.ndarray, lift_m: float, steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """Positions and velocities (steps, 3) of a smooth arc; the velocity is per unit of step index."""
+    """Positions and velocities (steps, 3) of the carry; the velocity is per unit of step index.
+
+    The grasped point turns about the fold line (the perpendicular bisector of start and end, seen from
+    above) on a half ellipse, with a minimum-jerk angle: horizontally ``mid + half * cos(angle)``, vertically
+    ``lift_m * sin(angle)`` over a straight rise from start to end height. With ``lift_m`` equal to half the
+    fold distance it is a half circle: the flap turns over like a page, taut, and lies down flat. A lower
+    arc (the sine bump over a straight line used before) brought the flap's tip closer to the fold line
+    than the flap is long: the flap buckled, dragged the cloth it should leave (6 mm in a triangle fold)
+    and lay down as a tent (a towel's second diagonal fold ended 5 cm high).
+    """
     s = _min_jerk(np.linspace(0.0, 1.0, steps + 1)[1:])
-    path = start + (end - start) * s[:, None]
-    path[:, 2] += lift_m * np.sin(np.pi * s)
+    angle = np.pi * s
+    mid = 0.5 * (start + end)
+    half = 0.5 * (start - end)
+    path = mid + half * np.cos(angle)[:, None]
+    path[:, 2] = start[2] + (end[2] - start[2]) * s + lift_m * np.sin(angle)
     velocity = np.gradient(path, axis=0)
     return path, velocity
+
+
+def fold_radius(start: np.ndarray, end: np.ndarray) -> float:
+    """Half the top-down distance of a carry: the apex of the default (half-circle) carry."""
+    return 0.5 * float(np.linalg.norm(np.asarray(end)[:2] - np.asarray(start)[:2]))
 
 
 def execute(scene: Scene, action: PickPlace, default_lift_m: float, rest_lengths: np.ndarray,
@@ -118,13 +135,13 @@ def execute(scene: Scene, action: PickPlace, default_lift_m: float, rest_lengths
     # pressing a folded flap into a stack of layers overstretched it (38 % strain).
     end[2] = max(end[2], 0.0, _stack_top(positions, end, config.stack_radius_m)) + config.place_clearance_m
     if action.lift_m is None:
-        # The family's lift, raised to half the fold distance (at most 0.15 m) for long folds: a flap
-        # lifted less than that drags over the cloth beneath and stretched 38 % in a triangle fold.
-        fold_distance = float(np.linalg.norm(end[:2] - start[:2]))
-        lift = max(default_lift_m, min(0.5 * fold_distance, config.max_auto_lift_m))
+        lift = min(max(fold_radius(start, end), config.min_lift_m), MAX_ACTION_HEIGHT_M - max(start[2], end[2]))
     else:
         lift = action.lift_m
-    arc_length = np.linalg.norm(end - start) + 2 * lift
+    radius = fold_radius(start, end)
+    # Length of the half ellipse (Ramanujan's approximation), at the mean carry speed.
+    a, b = max(radius, 1e-6), max(lift, 1e-6)
+    arc_length = 0.5 * np.pi * (3 * (a + b) - np.sqrt((3 * a + b) * (a + 3 * b)))
     steps = int(np.ceil(max(config.min_carry_s, arc_length / config.carry_speed_m_s) / model.opt.timestep))
     path, velocity = carry_path(start, end, lift, steps)
     velocity /= model.opt.timestep

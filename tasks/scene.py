@@ -24,7 +24,7 @@ class ClothMaterial:
     """Shell material of the cloth; areal density makes garments as light per square metre as the towel."""
     areal_density_kg_m2: float = 0.06 / 0.30**2
     radius_m: float = 0.003
-    young_pa: float = 2e5      # 4x REFERENCE's 5e4: strain during a carry 4-9 % instead of 10-30 %, less spring-back
+    young_pa: float = 2e5      # 4x REFERENCE's 5e4: 4-16 % carry strain instead of 8-44 %, and half the simulation time
     poisson: float = 0.2
     thickness_m: float = 1e-3
     damping: float = 1e-3

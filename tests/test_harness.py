@@ -82,11 +82,12 @@ class OffTablePolicy(Policy):
 
 class DyingPolicy(RandomPolicy):
     """Kills its worker process (as a segfaulting extension would) in episodes that start with the top-left
-    corner (corner instance 0, not 1); elsewhere it is the random policy."""
+    corner (corner instance 0, not 1); elsewhere it is the random policy. Privileged only to know that."""
     name = "dying"
+    privileged = True
 
     def act(self, observation, env=None) -> PolicyOutput:
-        if observation.step == 0 and observation.subtask == "top_left":
+        if env.step_index == 0 and env.current().subtask.id == "top_left":
             os._exit(3)
         return super().act(observation, env)
 

@@ -56,9 +56,9 @@ def test_wilson_rejects_bad_input(successes: object, n: object, z: float, messag
 
 
 def _episode(family: str, split: str, success: bool, iou: bool = True, error: float | None = 0.005,
-             reason: str | None = None) -> dict:
-    return {"family": family, "split": split, "success": success, "iou_success": iou,
-            "final_error_m": error, "failure_reason": reason}
+             reason: str | None = None, paper: bool | None = None) -> dict:
+    return {"family": family, "split": split, "success": success, "paper_success": success if paper is None else paper,
+            "iou_success": iou, "final_error_m": error, "failure_reason": reason}
 
 
 def test_summary_rows_counts_and_order() -> None:
@@ -96,7 +96,7 @@ def test_custom_split_follows_the_standard_splits(tmp_path: Path) -> None:
 
 
 def test_summary_rows_rejects_bad_records() -> None:
-    with pytest.raises(ValueError, match="record 0: missing key 'iou_success'"):
+    with pytest.raises(ValueError, match="record 0: missing key 'paper_success'"):
         summary_rows([{"family": "corner", "split": "seen", "success": True,
                        "final_error_m": None, "failure_reason": None}])
     with pytest.raises(ValueError, match="unknown family"):
@@ -144,7 +144,7 @@ def _write_runs(root: Path, with_capacity: bool = True) -> list[Path]:
 def test_write_and_load_roundtrip(tmp_path: Path) -> None:
     run_dir = _write_runs(tmp_path)[0]
     loaded = load_summary(run_dir)
-    assert loaded["schema"] == 1 and loaded["policy"] == "ours"
+    assert loaded["schema"] == 2 and loaded["policy"] == "ours"
     assert loaded["capacity"]["flops"] == 34_000_000_000
     assert len(loaded["rows"]) == len(FAMILIES) * len(SPLITS)
 

@@ -1,0 +1,176 @@
+"""The success rule tells a good fold from a bad one: small, fast versions of `bench validate`.
+
+A rule that a do-nothing policy passes, or that rejects the oracle with sub-pixel noise, fails here.
+Also: what a policy may see, the policy options, and the simulator branch the rule is built on.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import tasks  # noqa: F401  (chooses the headless GL backend before mujoco loads)
+from benchmark.cli import main
+from benchmark.episode import compute_reference, run_episode
+from policies.base import Policy, PolicyOutput
+from policies.registry import PolicyLoadError, load_policy
+from tasks.env import FoldingEnv, Observation, TaskSpec
+from tasks.metrics import MOVE_RULE, move_score
+
+SPECS = {
+    "corner-seen": TaskSpec("corner", 0, "seen", "picker"),
+    "corner-unseen-tasks": TaskSpec("corner", 0, "unseen-tasks", "picker"),
+    "tshirt-seen": TaskSpec("tshirt", 0, "seen", "picker"),
+}
+
+
+@pytest.fixture(scope="module")
+def references():
+    return {name: compute_reference(spec) for name, spec in SPECS.items()}
+
+
+def _episode(name, policy_name, references, **options):
+    policy = load_policy(policy_name, options={k: str(v) for k, v in options.items()})
+    return run_episode(SPECS[name], policy, references[name])
+
+
+# ---------------------------------------------------------------------------------------------------
+# The rule on made-up cloth states
+# ---------------------------------------------------------------------------------------------------
+def _states():
+    rng = np.random.default_rng(3)
+    before = rng.uniform(-0.15, 0.15, (100, 3))
+    oracle = before.copy()
+    oracle[:20, :2] += 0.08          # the move folds 20 vertices 8 cm over
+    return before, oracle
+
+
+def test_rule_passes_the_oracle_and_small_errors():
+    before, oracle = _states()
+    assert move_score(before, oracle, oracle).success
+    assert move_score(before, oracle + [0.003, 0.0, 0.0], oracle).success
+
+
+def test_rule_fails_doing_nothing_and_folding_elsewhere():
+    before, oracle = _states()
+    nothing = move_score(before, before, oracle)
+    assert not nothing.success and nothing.moved_vertices == 20 and nothing.moved_error_m == pytest.approx(0.08)
+    off = oracle.copy()
+    off[:20, 0] += 0.03              # the fold landed 3 cm away
+    assert not move_score(before, off, oracle).success
+    dragged = oracle.copy()
+    dragged[20:, 1] += 0.02          # the right part moved, but the rest of the cloth was dragged 2 cm
+    assert not move_score(before, dragged, oracle).success
+
+
+def test_rule_thresholds_are_recorded_with_its_name():
+    described = MOVE_RULE.describe()
+    assert described["name"] == MOVE_RULE.name and described["moved_error_m"] == MOVE_RULE.moved_error_m
+    assert str(int(1000 * MOVE_RULE.moved_error_m * 10) / 10).rstrip("0").rstrip(".") in described["text"]
+
+
+# ---------------------------------------------------------------------------------------------------
+# Probe policies on real episodes (picker mode, a few instances)
+# ---------------------------------------------------------------------------------------------------
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["corner-seen", "tshirt-seen"])
+def test_sub_pixel_noise_passes(name, references):
+    record = _episode(name, "noisy-oracle", references, sigma_mm=1.5)
+    assert record["failure_reason"] is None
+    assert record["success"], record["move_scores"]
+    assert all(m["counterfactual"] == "branch" for m in record["move_scores"])
+
+
+@pytest.mark.slow
+def test_the_oracle_passes_without_branching(references):
+    record = _episode("corner-seen", "oracle", references)
+    assert record["success"] and record["paper_success"]
+    assert all(m["counterfactual"] == "identical action" and m["moved_error_m"] == 0.0 for m in record["move_scores"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["corner-seen", "corner-unseen-tasks", "tshirt-seen"])
+def test_doing_nothing_fails(name, references):
+    # Under the paper's final-state rule, doing nothing passed corner unseen-tasks (8.8 mm < 12.5 mm).
+    record = _episode(name, "noop", references)
+    assert record["failure_reason"] is None and record["policy_acted"]
+    assert not record["success"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("probe, options", [("skip", {}), ("mirror", {}), ("offset", {"offset_mm": 30})])
+def test_wrong_folds_fail(probe, options, references):
+    record = _episode("corner-seen", probe, references, **options)
+    assert record["failure_reason"] is None
+    assert not record["success"], record["move_scores"]
+
+
+# ---------------------------------------------------------------------------------------------------
+# The branch the rule stands on
+# ---------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("mode", ["picker", "arm"])
+def test_oracle_branch_is_the_move_itself_and_leaves_no_trace(mode):
+    def run(branch: bool) -> tuple[list[np.ndarray], np.ndarray]:
+        env = FoldingEnv(TaskSpec("corner", 1, "seen", mode))
+        env.reset()
+        branched = []
+        for _ in range(2):
+            if branch:
+                branched.append(env.oracle_branch(env.save_state(), (env.current().move,))[0])
+            env.step(env.oracle_action())
+            if branch:
+                assert branched[-1].tobytes() == env.cloth_positions().tobytes()
+        final = env.cloth_positions()
+        env.close()
+        return branched, final
+
+    _, plain = run(False)
+    _, with_branches = run(True)
+    assert plain.tobytes() == with_branches.tobytes()
+
+
+# ---------------------------------------------------------------------------------------------------
+# Honest inputs
+# ---------------------------------------------------------------------------------------------------
+def test_observation_holds_no_labels():
+    assert {f.name for f in dataclasses.fields(Observation)} == {"depth", "mask", "points", "camera", "instruction"}
+
+
+class _Spy(Policy):
+    name = "spy"
+    seen: list = []
+
+    def act(self, observation, env=None) -> PolicyOutput:
+        _Spy.seen.append(env)
+        from policies.probes import empty_table_action
+        return PolicyOutput(empty_table_action(observation.points))
+
+
+def test_a_policy_that_is_not_privileged_never_gets_the_environment(references):
+    _Spy.seen = []
+    run_episode(SPECS["corner-unseen-tasks"], _Spy(), references["corner-unseen-tasks"])
+    assert _Spy.seen == [None]
+
+
+# ---------------------------------------------------------------------------------------------------
+# Policy options
+# ---------------------------------------------------------------------------------------------------
+def test_policy_options_are_typed_by_the_constructor():
+    assert load_policy("noisy-oracle", options={"sigma_mm": "2"}).sigma_m == pytest.approx(0.002)
+    assert load_policy("skip", options={"move": "1"}).move == 1
+
+
+def test_unknown_or_malformed_policy_options_are_refused_with_what_is_accepted():
+    with pytest.raises(PolicyLoadError, match=r"no option 'sigma'.*sigma_mm \(default 3.0\)"):
+        load_policy("noisy-oracle", options={"sigma": "2"})
+    with pytest.raises(PolicyLoadError, match="expected a float"):
+        load_policy("noisy-oracle", options={"sigma_mm": "wide"})
+
+
+def test_bench_run_refuses_a_bad_policy_arg(capsys, tmp_path):
+    code = main(["run", "--policy", "noop", "--policy-arg", "colour=red", "--families", "corner",
+                 "--instances", "1", "--mode", "picker", "--out", str(tmp_path / "run")])
+    assert code == 2 and "no option 'colour'" in capsys.readouterr().err
+    code = main(["run", "--policy", "noop", "--policy-arg", "colour", "--out", str(tmp_path / "run")])
+    assert code == 2 and "KEY=VALUE" in capsys.readouterr().err
