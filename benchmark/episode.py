@@ -30,7 +30,7 @@ from tasks.env import FoldingEnv, PlannedStep, TaskSpec, oracle_rollout, plan_ep
 from tasks.families import FAMILY_IDS, SPLITS
 from tasks.instructions import Instruction
 from tasks.metrics import SUCCESS_ERROR_M, SUCCESS_IOU, mask_iou, mean_particle_error, move_score, top_down_mask
-from tasks.primitive import InvalidActionError, PickPlace
+from tasks.primitive import Action, InvalidActionError, PickPlace, TwoHanded, hands_of
 
 # Keeps policy seeds apart from the environment's own streams (whose spawn keys start with 0 or 1).
 POLICY_SEED_DOMAIN = 1000
@@ -54,7 +54,7 @@ def reference_key(spec: TaskSpec, plan: Sequence[PlannedStep]) -> str:
     executed, not on who executes them, so splits with the same sub-task sequence share one reference.
     The moves are hashed because sub-task ids alone are not unique (the trousers' two waist-to-hem folds).
     """
-    moves = [[p.subtask.id, p.move.pick, p.move.target, p.move.gamma] for p in plan]
+    moves = [[p.subtask.id, [[m.pick, m.target, m.gamma] for m in p.moves]] for p in plan]
     digest = hashlib.sha256(json.dumps(moves).encode()).hexdigest()[:12]
     subtasks = "+".join(dict.fromkeys(p.subtask.id for p in plan))
     return f"{spec.family}/{spec.instance}/{spec.seed}/{spec.stream}/{spec.mode}/{subtasks}/{digest}"
@@ -88,22 +88,26 @@ class _UnusableOutput(ValueError):
         self.category = category
 
 
-def _check_output(output: Any) -> tuple[PickPlace, float | None]:
+def _check_output(output: Any) -> tuple[Action, float | None]:
     """The action and done estimate of a policy's output; _UnusableOutput (with the reason) if unusable."""
     if not isinstance(output, PolicyOutput):
         raise _UnusableOutput(f"policy returned {type(output).__name__}, expected policies.base.PolicyOutput")
     action = output.action
-    if not isinstance(action, PickPlace):
-        raise _UnusableOutput(f"policy returned an action of type {type(action).__name__}, expected PickPlace")
-    try:
-        pick = np.asarray(action.pick, dtype=np.float64)
-        place = np.asarray(action.place, dtype=np.float64)
-        lift = None if action.lift_m is None else float(action.lift_m)
-    except (TypeError, ValueError) as error:
-        raise _UnusableOutput(f"policy returned an action that is not numeric ({error})") from None
-    if not (np.all(np.isfinite(pick)) and np.all(np.isfinite(place)) and (lift is None or np.isfinite(lift))):
-        raise _UnusableOutput(f"policy returned a non-finite action: pick={pick.tolist()}, "
-                              f"place={place.tolist()}, lift_m={lift}", "non-finite action")
+    if not isinstance(action, (PickPlace, TwoHanded)):
+        raise _UnusableOutput(f"policy returned an action of type {type(action).__name__}, expected PickPlace "
+                              "(one hand) or TwoHanded")
+    for hand in (action.hands if isinstance(action, TwoHanded) else (action,)):
+        if not isinstance(hand, PickPlace):
+            raise _UnusableOutput(f"a TwoHanded action holds a {type(hand).__name__}, expected PickPlace")
+        try:
+            pick = np.asarray(hand.pick, dtype=np.float64)
+            place = np.asarray(hand.place, dtype=np.float64)
+            lift = None if hand.lift_m is None else float(hand.lift_m)
+        except (TypeError, ValueError) as error:
+            raise _UnusableOutput(f"policy returned an action that is not numeric ({error})") from None
+        if not (np.all(np.isfinite(pick)) and np.all(np.isfinite(place)) and (lift is None or np.isfinite(lift))):
+            raise _UnusableOutput(f"policy returned a non-finite action: pick={pick.tolist()}, "
+                                  f"place={place.tolist()}, lift_m={lift}", "non-finite action")
     return action, _finite_or_none(output.done)
 
 
@@ -134,10 +138,11 @@ class _Episode:
     def add_move(self, env: FoldingEnv, done: float | None, policy_wall_s: float | None) -> None:
         step = env.history[-1]
         report = step.report
+        hands = hands_of(step.action)
         self.actions.append({
             "step": step.step, "actor": step.actor, "subtask": step.subtask, "instruction": step.instruction,
-            "pick": step.action.pick.tolist(), "place": step.action.place.tolist(), "lift_m": step.action.lift_m,
-            "grasped_vertex": report.grasped_vertex, "sim_steps": report.sim_steps,
+            "hands": [{"pick": h.pick.tolist(), "place": h.place.tolist(), "lift_m": h.lift_m} for h in hands],
+            "grasped_vertices": list(report.grasped_vertices), "sim_steps": report.sim_steps,
             "settle_steps": report.settle_steps, "max_edge_strain": _finite_or_none(report.max_edge_strain),
             "done": done, "error_m": _finite_or_none(
                 mean_particle_error(env.cloth_positions(), self.reference.states[step.step])),
@@ -272,18 +277,20 @@ def _one_move(env: FoldingEnv, policy: Policy, timestep, episode: _Episode):
     return next_timestep
 
 
-def _same_action(a: PickPlace, b: PickPlace) -> bool:
-    a, b = a.validated(), b.validated()
-    return bool(np.array_equal(a.pick, b.pick) and np.array_equal(a.place, b.place) and a.lift_m == b.lift_m)
+def _same_action(a: Action, b: Action) -> bool:
+    a_hands, b_hands = hands_of(a), hands_of(b)
+    return len(a_hands) == len(b_hands) and all(
+        np.array_equal(x.pick, y.pick) and np.array_equal(x.place, y.place) and x.lift_m == y.lift_m
+        for x, y in zip(a_hands, b_hands))
 
 
-def _score_move(env: FoldingEnv, episode: _Episode, branch: _Branch, action: PickPlace) -> None:
+def _score_move(env: FoldingEnv, episode: _Episode, branch: _Branch, action: Action) -> None:
     achieved = env.cloth_positions()
     if _same_action(action, branch.oracle_action):
         # The simulator is deterministic (tested): the same action from the same state gives this state.
         oracle_after, failure, how = achieved, None, "identical action"
     else:
-        oracle_after, failure = env.oracle_branch(branch.state, (branch.planned.move,))
+        oracle_after, failure = env.oracle_branch(branch.state, branch.planned.moves)
         how = "branch"
     entry: dict[str, Any] = {"step": branch.planned_step, "subtask": branch.planned.subtask.id,
                              "move": branch.planned.move_index, "counterfactual": how}

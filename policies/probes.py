@@ -24,7 +24,7 @@ import numpy as np
 
 from policies.base import Policy, PolicyOutput, episode_rng
 from tasks.families import mirrored_subtask
-from tasks.primitive import PickPlace
+from tasks.primitive import PickPlace, TwoHanded
 from tasks.scene import WORKSPACE_HALF_M
 
 def empty_table_action(cloth_points: np.ndarray) -> PickPlace:
@@ -40,8 +40,14 @@ def empty_table_action(cloth_points: np.ndarray) -> PickPlace:
 
 
 def _is_last_move(env) -> float:
-    planned = env.current()
-    return 1.0 if planned.move_index == len(planned.subtask.moves) - 1 else 0.0
+    return 1.0 if env.current().last_of_subtask else 0.0
+
+
+def _each_hand(action, change):
+    """`action` with `change(pick_place)` applied to each hand's PickPlace."""
+    if isinstance(action, TwoHanded):
+        return TwoHanded(change(action.first), change(action.second))
+    return change(action)
 
 
 class NoisyOracle(Policy):
@@ -58,10 +64,11 @@ class NoisyOracle(Policy):
         self._rng = episode_rng(seed)
 
     def act(self, observation, env=None) -> PolicyOutput:
-        action = env.oracle_action()
-        noise = np.zeros((2, 3))
-        noise[:, :2] = self._rng.normal(0.0, self.sigma_m, (2, 2))
-        return PolicyOutput(PickPlace(action.pick + noise[0], action.place + noise[1]), done=_is_last_move(env))
+        def noisy(hand: PickPlace) -> PickPlace:
+            noise = np.zeros((2, 3))
+            noise[:, :2] = self._rng.normal(0.0, self.sigma_m, (2, 2))
+            return PickPlace(hand.pick + noise[0], hand.place + noise[1])
+        return PolicyOutput(_each_hand(env.oracle_action(), noisy), done=_is_last_move(env))
 
 
 class Noop(Policy):
@@ -98,7 +105,7 @@ class Mirror(Policy):
     def act(self, observation, env=None) -> PolicyOutput:
         planned = env.current()
         other = env.family.subtasks[mirrored_subtask(env.spec.family, planned.subtask.id)]
-        return PolicyOutput(env.action_for(other.moves[planned.move_index]), done=_is_last_move(env))
+        return PolicyOutput(env.action_for_moves(other.steps[planned.move_index]), done=_is_last_move(env))
 
 
 class Offset(Policy):
@@ -115,8 +122,11 @@ class Offset(Policy):
         self._rng = episode_rng(seed)
 
     def act(self, observation, env=None) -> PolicyOutput:
-        action = env.oracle_action()
         angle = self._rng.uniform(0.0, 2.0 * np.pi)
-        place = action.place + self.offset_m * np.array([np.cos(angle), np.sin(angle), 0.0])
-        place[:2] = np.clip(place[:2], -WORKSPACE_HALF_M, WORKSPACE_HALF_M)
-        return PolicyOutput(PickPlace(action.pick, place), done=_is_last_move(env))
+        shift = self.offset_m * np.array([np.cos(angle), np.sin(angle), 0.0])
+
+        def shifted(hand: PickPlace) -> PickPlace:   # both hands of a pair by the same shift: the fold moves
+            place = hand.place + shift
+            place[:2] = np.clip(place[:2], -WORKSPACE_HALF_M, WORKSPACE_HALF_M)
+            return PickPlace(hand.pick, place)
+        return PolicyOutput(_each_hand(env.oracle_action(), shifted), done=_is_last_move(env))

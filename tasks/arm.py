@@ -121,13 +121,14 @@ def _quat_mul(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
     return out
 
 
-def _build_arm_mjcf(angle_unit: str) -> mjcf.RootElement:
-    """Returns rail + arm + hand as one MJCF model (root named ``_ARM_MODEL``), adapted as described above.
+def _build_arm_mjcf(angle_unit: str, name: str = _ARM_MODEL) -> mjcf.RootElement:
+    """Returns rail + arm + hand as one MJCF model (root named `name`), adapted as described above.
 
     Args:
       angle_unit: "degree" or "radian", the compiler angle unit of the model it will be attached to.
+      name: the model's name, which prefixes every element when attached (two arms need two names).
     """
-    arm = JacoArm(name=_ARM_MODEL)
+    arm = JacoArm(name=name)
     hand = JacoHand(name=_HAND_MODEL)
 
     # Fingers: freeze each finger body at _FINGER_ANGLE about its hinge (the joint's default axis, local
@@ -186,7 +187,12 @@ class KinovaArm:
     JOINTS: tuple[str, ...] = (f"{_ARM_MODEL}/{_RAIL}",) + tuple(f"{_ARM_MODEL}/joint_{i}" for i in range(1, 7))
     ACTUATORS: tuple[str, ...] = JOINTS  # each position actuator is named after its joint
 
-    def __init__(self, base_pos: Sequence[float] = (0.0, -0.45, 0.0), base_yaw: float = math.pi / 2):
+    def __init__(self, base_pos: Sequence[float] = (0.0, -0.45, 0.0), base_yaw: float = math.pi / 2,
+                 name: str = _ARM_MODEL):
+        self.name = name
+        self.GRIP_BODY = f"{name}/{_HAND_MODEL}/{_GRIP}"
+        self.JOINTS = (f"{name}/{_RAIL}",) + tuple(f"{name}/joint_{i}" for i in range(1, 7))
+        self.ACTUATORS = self.JOINTS
         self.base_pos = np.asarray(base_pos, dtype=float).reshape(3)
         self.base_yaw = float(base_yaw)
         self._facing = np.array([math.cos(self.base_yaw), math.sin(self.base_yaw), 0.0])
@@ -227,7 +233,7 @@ class KinovaArm:
 
     def _mount(self, root: mjcf.RootElement) -> None:
         angle_unit = root.compiler.angle or "degree"
-        frame = root.attach(_build_arm_mjcf(angle_unit))
+        frame = root.attach(_build_arm_mjcf(angle_unit, self.name))
         frame.pos = self.base_pos
         frame.quat = (math.cos(self.base_yaw / 2), 0.0, 0.0, math.sin(self.base_yaw / 2))
 

@@ -21,8 +21,8 @@ from tasks.camera import CameraInfo, cloth_mask, visible_point_cloud
 from tasks.cloth import ClothMesh, make_cloth
 from tasks.families import FAMILY_IDS, SPLITS, Move, SubTask, check_split, get_family, policy_acts
 from tasks.metrics import mean_particle_error
-from tasks.primitive import (InvalidActionError, PickPlace, PrimitiveConfig, PrimitiveReport, UnstableSimulationError,
-                             check_stable, execute)
+from tasks.primitive import (Action, InvalidActionError, PickPlace, PrimitiveConfig, PrimitiveReport, TwoHanded,
+                             UnstableSimulationError, check_stable, execute, hands_of)
 from tasks.scene import MAX_ACTION_HEIGHT_M, MODES, WORKSPACE_HALF_M, Scene, SceneConfig
 
 STREAMS = {"eval": 0, "train": 1}
@@ -60,14 +60,19 @@ class TaskSpec:
 
 @dataclass(frozen=True)
 class PlannedStep:
+    """One environment step: one move, or two at once (one per hand) in a two-handed sub-task."""
     subtask: SubTask
-    move_index: int
+    move_index: int      # the step's index within its sub-task (SubTask.steps)
     actor: str           # "policy" | "oracle"
     instruction: str
 
     @property
-    def move(self) -> Move:
-        return self.subtask.moves[self.move_index]
+    def moves(self) -> tuple[Move, ...]:
+        return self.subtask.steps[self.move_index]
+
+    @property
+    def last_of_subtask(self) -> bool:
+        return self.move_index == len(self.subtask.steps) - 1
 
 
 @dataclass
@@ -95,7 +100,7 @@ class StepRecord:
     subtask: str
     actor: str
     instruction: str
-    action: PickPlace
+    action: Action               # validated
     report: PrimitiveReport
 
 
@@ -127,7 +132,7 @@ def plan_episode(spec: TaskSpec, custom: tuple[instruction_sets.Instruction, ...
             actor, text = "policy", options[int(rng.integers(len(options)))].text
         else:
             actor, text = "oracle", instruction_sets.canonical_instruction(spec.family, subtask.id)
-        plan.extend(PlannedStep(subtask, k, actor, text) for k in range(len(subtask.moves)))
+        plan.extend(PlannedStep(subtask, k, actor, text) for k in range(len(subtask.steps)))
     return plan
 
 
@@ -170,7 +175,7 @@ class FoldingEnv(dm_env.Environment):
             return dm_env.TimeStep(dm_env.StepType.LAST, 0.0, 0.0, self.observation())
         return dm_env.restart(self.observation())
 
-    def step(self, action: PickPlace) -> dm_env.TimeStep:
+    def step(self, action: Action) -> dm_env.TimeStep:
         """Executes one move. Raises InvalidActionError (state unchanged) for an impossible action; an
         unstable simulation ends the episode with `failure` set instead of raising."""
         if self.scene is None:
@@ -178,15 +183,14 @@ class FoldingEnv(dm_env.Environment):
         if self._step >= len(self.plan) or self.failure is not None:
             raise RuntimeError("the episode is over; call reset() to start again")
         planned = self.plan[self._step]
-        lift = self.family.lift_m
         try:
-            report = execute(self.scene, action, lift, self._rest_lengths, self._edges, self.primitive_config,
+            report = execute(self.scene, action, self._rest_lengths, self._edges, self.primitive_config,
                              self.on_sim_step)
         except UnstableSimulationError as error:
             self.failure = str(error)
             return dm_env.termination(0.0, self.observation())
         self.history.append(StepRecord(self._step, planned.subtask.id, planned.actor, planned.instruction,
-                                       action.validated(), report))
+                                       _validated(action), report))
         self._step += 1
         reward = self._reward()
         if self._step == len(self.plan):
@@ -228,9 +232,14 @@ class FoldingEnv(dm_env.Environment):
         positions = self.cloth_positions()
         return {name: positions[index] for name, index in self.cloth.keypoints.items()}
 
-    def oracle_action(self) -> PickPlace:
-        """The scripted expert's action for the next move, from the true keypoint positions."""
-        return self.action_for(self.plan[self._step].move)
+    def oracle_action(self) -> Action:
+        """The scripted expert's action for the next step, from the true keypoint positions."""
+        return self.action_for_moves(self.plan[self._step].moves)
+
+    def action_for_moves(self, moves: tuple[Move, ...]) -> Action:
+        """One hand per move: a PickPlace, or a TwoHanded action for a pair."""
+        actions = [self.action_for(move) for move in moves]
+        return actions[0] if len(actions) == 1 else TwoHanded(*actions)
 
     def action_for(self, move: Move) -> PickPlace:
         """The scripted action of any move of this family (not only the planned one) in the current state."""
@@ -269,7 +278,8 @@ class FoldingEnv(dm_env.Environment):
         mujoco.mj_forward(scene.model, scene.data)
 
     def oracle_branch(self, state: SimState, moves: tuple[Move, ...]) -> tuple[np.ndarray | None, str | None]:
-        """The cloth after the oracle executes `moves` from `state`, and the failure if one occurred.
+        """The cloth after the oracle executes `moves` (one step: one hand per move) from `state`, and the
+        failure if one occurred.
 
         The environment is left in the state it had before the call; episode bookkeeping (step index,
         history) is untouched. This is how a policy's move is scored against the oracle's move from
@@ -279,9 +289,7 @@ class FoldingEnv(dm_env.Environment):
         self.restore_state(state)
         failure = None
         try:
-            for move in moves:
-                execute(self.scene, self.action_for(move), self.family.lift_m, self._rest_lengths, self._edges,
-                        self.primitive_config)
+            execute(self.scene, self.action_for_moves(moves), self._rest_lengths, self._edges, self.primitive_config)
             positions = self.cloth_positions()
         except (UnstableSimulationError, InvalidActionError) as error:
             positions, failure = None, str(error)
@@ -302,6 +310,11 @@ class FoldingEnv(dm_env.Environment):
         if self.reference_states is None:
             return 0.0
         return -mean_particle_error(self.cloth_positions(), self.reference_states[self._step - 1])
+
+
+def _validated(action: Action) -> Action:
+    hands = hands_of(action)
+    return hands[0] if len(hands) == 1 else TwoHanded(*hands)
 
 
 def oracle_rollout(spec: TaskSpec, **env_kwargs) -> tuple[list[np.ndarray], str | None]:

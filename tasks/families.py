@@ -2,8 +2,11 @@
 
 A task instance is a *sequence of sub-tasks*; each sub-task has one instruction and one or more
 pick-and-place *moves*. The oracle executes a move by picking the `pick` keypoint and placing it at
-``pick + gamma * (target - pick)`` (REFERENCE section 1). A single arm performs the paper's
-two-picker moves as two sequential single-arm moves of the same sub-task.
+``pick + gamma * (target - pick)`` (REFERENCE section 1). The paper's two-picker moves (a towel's
+edge corners, a garment's hem corners, a trouser leg's waist and hem) are two-handed: both moves of a
+pair happen in one environment step, one per hand. Done one after the other by a single hand, the first
+move of a pair twisted the cloth, dragged the half it should leave by 16-23 mm and sprang back by
+11-41 mm after release, so that 3 mm of noise changed a trouser fold by 20-33 mm.
 
 Roles decide who acts in an episode (REFERENCE section 2): in the `seen` and `unseen-instructions`
 splits the policy executes the ``seen`` sub-tasks, in `unseen-tasks` only the ``unseen`` ones; the
@@ -36,6 +39,13 @@ class SubTask:
     id: str
     role: str  # "seen" | "unseen" | "oracle"
     moves: tuple[Move, ...]
+    two_handed: bool = False   # the moves are done in pairs, one per hand, as the paper's two pickers do
+
+    @property
+    def steps(self) -> tuple[tuple[Move, ...], ...]:
+        """The moves grouped by environment step: pairs when two-handed (an odd last move goes alone)."""
+        size = 2 if self.two_handed else 1
+        return tuple(self.moves[i:i + size] for i in range(0, len(self.moves), size))
 
 
 @dataclass(frozen=True)
@@ -107,7 +117,8 @@ def _half_family() -> Family:
     subtasks = {}
     for direction, pairs in _HALF_MOVES.items():
         moves = tuple(Move(p, t, g) for (p, t), g in zip(pairs, (0.9, 0.9, 1.0)))
-        subtasks[direction] = SubTask(direction, "unseen" if direction == "down" else "seen", moves)
+        # Two hands take the two corners, then one hand the middle of the edge.
+        subtasks[direction] = SubTask(direction, "unseen" if direction == "down" else "seen", moves, two_handed=True)
 
     def sequence(split: str, rng: np.random.Generator) -> tuple[str, ...]:
         if split == "unseen-tasks":
@@ -122,7 +133,7 @@ def _tshirt_family() -> Family:
         "left_sleeve": SubTask("left_sleeve", "unseen", (Move("left_sleeve_tip", "left_sleeve_target", 1.0),)),
         "right_sleeve": SubTask("right_sleeve", "seen", (Move("right_sleeve_tip", "right_sleeve_target", 1.0),)),
         "hem_to_shoulders": SubTask("hem_to_shoulders", "oracle", (
-            Move("bottom_left", "left_shoulder", 1.1), Move("bottom_right", "right_shoulder", 1.1))),
+            Move("bottom_left", "left_shoulder", 1.1), Move("bottom_right", "right_shoulder", 1.1)), two_handed=True),
     }
     return Family("tshirt", "tshirt", 0.125, (-40.0, 40.0), subtasks,
                   lambda split, rng: ("left_sleeve", "right_sleeve", "hem_to_shoulders"))
@@ -133,13 +144,14 @@ def _trousers_family() -> Family:
     # a gripper coming from above grasps the top layer.
     subtasks = {
         "left_fold": SubTask("left_fold", "seen", (
-            Move("waist_left", "waist_right", 1.0), Move("left_hem_outer", "right_hem_outer", 1.0))),
+            Move("waist_left", "waist_right", 1.0), Move("left_hem_outer", "right_hem_outer", 1.0)), two_handed=True),
         "right_fold": SubTask("right_fold", "unseen", (
-            Move("waist_right", "waist_left", 1.0), Move("right_hem_outer", "left_hem_outer", 1.0))),
+            Move("waist_right", "waist_left", 1.0), Move("right_hem_outer", "left_hem_outer", 1.0)), two_handed=True),
         "waist_to_hem__left": SubTask("waist_to_hem", "oracle", (
-            Move("waist_left", "left_hem_outer", 1.0), Move("waist_centre", "left_hem_inner", 1.0))),
+            Move("waist_left", "left_hem_outer", 1.0), Move("waist_centre", "left_hem_inner", 1.0)), two_handed=True),
         "waist_to_hem__right": SubTask("waist_to_hem", "oracle", (
-            Move("waist_right", "right_hem_outer", 1.0), Move("waist_centre", "right_hem_inner", 1.0))),
+            Move("waist_right", "right_hem_outer", 1.0), Move("waist_centre", "right_hem_inner", 1.0)),
+            two_handed=True),
     }
 
     def sequence(split: str, rng: np.random.Generator) -> tuple[str, ...]:

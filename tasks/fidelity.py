@@ -2,8 +2,7 @@
 
 The ideal fold of a sub-task reflects the part of the cloth on the picked side of the fold line (the
 perpendicular bisector of pick and place, seen from above) across that line, as a crisp paper fold
-would. A sub-task performed with two single-arm moves where the paper uses two pickers at once (the
-half fold's corners, the garments' pairs) is one fold: `FOLD_MOVE` names the move whose line it is.
+would. A two-handed step (the half fold's corners, the garments' pairs) is one fold.
 The ideal of a whole episode applies the sub-tasks' folds in order to the flat mesh, with the
 keypoints read from the ideal state itself, exactly as the oracle reads them from the simulated one.
 
@@ -19,18 +18,16 @@ import numpy as np
 
 from tasks.families import SubTask
 
-# Which move's fold line a sub-task's ideal fold uses; sub-tasks not listed fold once per move.
-# A two-picker move performed as two single-arm moves folds along one line; the half fold's corner moves
-# (gamma 0.9) only prepare the fold along its middle move's line.
-FOLD_MOVE = {"half": 2, "tshirt/hem_to_shoulders": 0, "trousers": 0}
+# A sub-task's steps each fold the ideal cloth once, along the line of the step's first move (both
+# moves of a two-handed step share it), except in the half fold, whose corner step (gamma 0.9) only
+# prepares the fold along its middle step's line.
+PREPARING_STEPS = {"half": (0,)}
 
 
-def fold_lines(family: str, subtask: SubTask) -> tuple[int, ...]:
-    """Indices of the sub-task's moves that each fold the ideal cloth once."""
-    index = FOLD_MOVE.get(f"{family}/{subtask.id}", FOLD_MOVE.get(family))
-    if index is None or family == "tshirt" and subtask.id != "hem_to_shoulders":
-        return tuple(range(len(subtask.moves)))
-    return (index,)
+def fold_steps(family: str, subtask: SubTask) -> tuple[int, ...]:
+    """Indices of the sub-task's steps that each fold the ideal cloth once."""
+    skip = PREPARING_STEPS.get(family, ())
+    return tuple(k for k in range(len(subtask.steps)) if k not in skip)
 
 
 def reflect_across_bisector(points: np.ndarray, pick: np.ndarray, place: np.ndarray) -> np.ndarray:
@@ -48,23 +45,27 @@ def reflect_across_bisector(points: np.ndarray, pick: np.ndarray, place: np.ndar
     return points
 
 
-def ideal_fold(vertices: np.ndarray, keypoints: dict[str, int], family: str,
-               subtasks: Sequence[SubTask]) -> tuple[np.ndarray, np.ndarray]:
-    """Ideal xy positions (N, 3; z is the layer index) after folding `subtasks` in order, and the number
-    of layers (N,) each vertex ends up in: the base layer is 1, each fold over it adds one."""
+def ideal_fold(vertices: np.ndarray, keypoints: dict[str, int], family: str, subtasks: Sequence[SubTask],
+               spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Ideal positions (N, 3; xy, z = 0) after folding `subtasks` in order, and the number of layers (N,)
+    of the stack at each vertex: 1 on the flat cloth, a folded flap adds its own to what it lands on."""
     points = np.array(vertices, dtype=np.float64)
     points[:, 2] = 0.0
     layers = np.ones(len(points), dtype=np.int64)
     for subtask in subtasks:
-        for index in fold_lines(family, subtask):
-            move = subtask.moves[index]
+        for index in fold_steps(family, subtask):
+            move = subtask.steps[index][0]
             pick, target = points[keypoints[move.pick]], points[keypoints[move.target]]
             place = pick + move.gamma * (target - pick)
-            normal = place[:2] - pick[:2]
-            flap = (points[:, :2] - 0.5 * (pick[:2] + place[:2])) @ normal < 0
+            flap = (points[:, :2] - 0.5 * (pick[:2] + place[:2])) @ (place[:2] - pick[:2]) < 0
             points = reflect_across_bisector(points, pick, place)
-            # A folded layer lands on top of everything: its layer count becomes the stack's plus its own.
-            layers[flap] = layers[flap] + layers[~flap].max(initial=0) if (~flap).any() else layers[flap]
+            if flap.any() and (~flap).any():
+                gaps = np.linalg.norm(points[flap, None, :2] - points[None, ~flap, :2], axis=2)
+                beneath = np.where(gaps < spacing_m, layers[~flap][None, :], 0).max(axis=1)
+                flap_layers = layers[flap] + beneath
+                stack = np.where(gaps < spacing_m, flap_layers[:, None], 0).max(axis=0)
+                layers[~flap] = np.maximum(layers[~flap], stack)
+                layers[flap] = flap_layers
     return points, layers
 
 

@@ -48,6 +48,9 @@ class PickPlace:
         return PickPlace(pick, place, None if lift is None else float(lift))
 
 
+SETTLE_QUANTILE = 0.95
+
+
 @dataclass(frozen=True)
 class PrimitiveConfig:
     grasp_threshold_m: float = 0.02
@@ -58,7 +61,7 @@ class PrimitiveConfig:
     min_lift_m: float = 0.03            # the apex of a very short carry (the default apex is the fold radius)
     stack_radius_m: float = 0.02        # the cloth within this distance (top-down) of the place point is "beneath"
     hold_steps: int = 10                # let the cloth follow before opening
-    settle_speed_m_s: float = 0.03      # at rest once every vertex is slower than this ...
+    settle_speed_m_s: float = 0.03      # at rest once 95 % of the vertices are slower than this ...
     settle_quiet_steps: int = 5         # ... for this many consecutive steps
     max_settle_steps: int = 400
 
@@ -70,6 +73,7 @@ class PrimitiveReport:
     settle_steps: int
     wall_s: float
     max_edge_strain: float               # max over carry steps of |length / rest length - 1|
+    grasped_vertices: tuple[int, ...] = ()   # one per hand that grasped cloth
 
 
 def _min_jerk(s: np.ndarray) -> np.ndarray:
@@ -102,57 +106,102 @@ def fold_radius(start: np.ndarray, end: np.ndarray) -> float:
     return 0.5 * float(np.linalg.norm(np.asarray(end)[:2] - np.asarray(start)[:2]))
 
 
-def execute(scene: Scene, action: PickPlace, default_lift_m: float, rest_lengths: np.ndarray,
-            edges: np.ndarray, config: PrimitiveConfig = PrimitiveConfig(),
+@dataclass(frozen=True)
+class TwoHanded:
+    """Two pick-and-places carried out at once, one per hand, as the paper's two pickers do."""
+    first: PickPlace
+    second: PickPlace
+
+    @property
+    def hands(self) -> tuple[PickPlace, PickPlace]:
+        return self.first, self.second
+
+    def validated(self) -> "TwoHanded":
+        return TwoHanded(self.first.validated(), self.second.validated())
+
+
+Action = PickPlace | TwoHanded
+
+
+def hands_of(action: Action) -> tuple[PickPlace, ...]:
+    """The validated pick-and-places of an action, one per hand used."""
+    if isinstance(action, TwoHanded):
+        return action.validated().hands
+    if isinstance(action, PickPlace):
+        return (action.validated(),)
+    raise InvalidActionError(f"an action is a PickPlace or a TwoHanded, got {type(action).__name__}")
+
+
+@dataclass
+class _Carry:
+    hand: object
+    vertex: int
+    start: np.ndarray
+    end: np.ndarray
+    lift_m: float
+    path: np.ndarray | None = None
+    velocity: np.ndarray | None = None
+
+
+def execute(scene: Scene, action: Action, rest_lengths: np.ndarray, edges: np.ndarray,
+            config: PrimitiveConfig = PrimitiveConfig(),
             on_step: Callable[[int], None] | None = None) -> PrimitiveReport:
-    """Runs one pick-and-place on the scene; raises UnstableSimulationError on a simulator warning.
+    """Runs one pick-and-place (or two at once) on the scene; raises UnstableSimulationError on a
+    simulator warning and InvalidActionError, before anything moves, for an action it cannot carry out.
 
     `on_step(k)` is called after every physics step k (for recording videos; keep it None when timing).
     """
     import mujoco
 
     started = time.perf_counter()
-    action = action.validated()
+    moves = hands_of(action)
+    # A one-handed move is hand 0's; of two, hand 0 (the near side) takes the pick nearer to it.
+    if len(moves) == 2 and moves[1].pick[1] < moves[0].pick[1]:
+        moves = (moves[1], moves[0])
     model, data = scene.model, scene.data
-    if scene.arm is not None:
-        try:
-            scene.arm.reach(action.pick)
-            scene.arm.reach(action.place + [0.0, 0.0, config.place_clearance_m])
-        except ValueError as error:
-            raise InvalidActionError(str(error)) from error
+    for hand, move in zip(scene.hands, moves):
+        if hand.arm is not None:
+            try:
+                hand.arm.reach(move.pick)
+                hand.arm.reach(move.place + [0.0, 0.0, config.place_clearance_m])
+            except ValueError as error:
+                raise InvalidActionError(str(error)) from error
     warnings_before = [w.number for w in data.warning]
 
     positions = scene.cloth_positions()
-    distances = np.linalg.norm(positions - action.pick, axis=1)
-    vertex = int(np.argmin(distances))
-    if distances[vertex] > config.grasp_threshold_m:
-        # Nothing within reach of the fingers: the gripper closes on air and the cloth stays as it is.
+    carries: list[_Carry] = []
+    for hand, move in zip(scene.hands, moves):
+        distances = np.linalg.norm(positions - move.pick, axis=1)
+        vertex = int(np.argmin(distances))
+        if distances[vertex] > config.grasp_threshold_m or any(c.vertex == vertex for c in carries):
+            continue   # nothing within reach of these fingers: the hand closes on air
+        start, end = positions[vertex], move.place.copy()
+        # Lower onto whatever already lies at the place point, as a gripper that stops on contact would:
+        # pressing a folded flap into a stack of layers overstretched it (38 % strain).
+        end[2] = max(end[2], 0.0, _stack_top(positions, end, config.stack_radius_m)) + config.place_clearance_m
+        if move.lift_m is None:
+            lift = min(max(fold_radius(start, end), config.min_lift_m), MAX_ACTION_HEIGHT_M - max(start[2], end[2]))
+        else:
+            lift = move.lift_m
+        carries.append(_Carry(hand, vertex, start, end, lift))
+    if not carries:
         return PrimitiveReport(None, 0, 0, time.perf_counter() - started, 0.0)
 
-    start = positions[vertex]
-    end = action.place.copy()
-    # Lower onto whatever already lies at the place point, as a gripper that stops on contact would:
-    # pressing a folded flap into a stack of layers overstretched it (38 % strain).
-    end[2] = max(end[2], 0.0, _stack_top(positions, end, config.stack_radius_m)) + config.place_clearance_m
-    if action.lift_m is None:
-        lift = min(max(fold_radius(start, end), config.min_lift_m), MAX_ACTION_HEIGHT_M - max(start[2], end[2]))
-    else:
-        lift = action.lift_m
-    radius = fold_radius(start, end)
-    # Length of the half ellipse (Ramanujan's approximation), at the mean carry speed.
-    a, b = max(radius, 1e-6), max(lift, 1e-6)
-    arc_length = 0.5 * np.pi * (3 * (a + b) - np.sqrt((3 * a + b) * (a + 3 * b)))
-    steps = int(np.ceil(max(config.min_carry_s, arc_length / config.carry_speed_m_s) / model.opt.timestep))
-    path, velocity = carry_path(start, end, lift, steps)
-    velocity /= model.opt.timestep
-
-    _move_gripper(scene, start, np.zeros(3), teleport=True)
-    _close_fingers(scene, positions, vertex, config.grasp_radius_m)
+    # Both hands move in step, for as long as the longer carry takes at the mean carry speed.
+    duration = max(_arc_length(c.start, c.end, c.lift_m) for c in carries) / config.carry_speed_m_s
+    steps = int(np.ceil(max(config.min_carry_s, duration) / model.opt.timestep))
+    for c in carries:
+        c.path, c.velocity = carry_path(c.start, c.end, c.lift_m, steps)
+        c.velocity /= model.opt.timestep
+        _move_gripper(scene, c.hand, c.start, np.zeros(3), teleport=True)
+    for c in carries:
+        _close_fingers(scene, c.hand, positions, c.vertex, config.grasp_radius_m)
 
     sim_steps = 0
     max_strain = 0.0
-    for target, target_velocity in zip(path, velocity):
-        _move_gripper(scene, target, target_velocity)
+    for k in range(steps):
+        for c in carries:
+            _move_gripper(scene, c.hand, c.path[k], c.velocity[k])
         mujoco.mj_step(model, data)
         sim_steps += 1
         if on_step is not None:
@@ -161,7 +210,8 @@ def execute(scene: Scene, action: PickPlace, default_lift_m: float, rest_lengths
         max_strain = max(max_strain, float(strain.max()))
         check_stable(data, warnings_before)
     for _ in range(config.hold_steps):
-        _move_gripper(scene, end, np.zeros(3))
+        for c in carries:
+            _move_gripper(scene, c.hand, c.end, np.zeros(3))
         mujoco.mj_step(model, data)
         sim_steps += 1
     check_stable(data, warnings_before)
@@ -170,38 +220,48 @@ def execute(scene: Scene, action: PickPlace, default_lift_m: float, rest_lengths
     settle_steps, quiet = 0, 0
     dof = model.body_dofadr[scene.vertex_body_ids][:, None] + np.arange(3)
     while settle_steps < config.max_settle_steps and quiet < config.settle_quiet_steps:
-        if scene.arm is not None:
-            scene.arm.control(data, end, np.zeros(3))
+        for c in carries:
+            if c.hand.arm is not None:
+                c.hand.arm.control(data, c.end, np.zeros(3))
         mujoco.mj_step(model, data)
         settle_steps += 1
         if on_step is not None:
             on_step(sim_steps + settle_steps)
-        speed = np.linalg.norm(data.qvel[dof], axis=1).max()
+        # The 95th percentile, not the maximum: in a stack a few vertices chatter against the layer beneath
+        # at 4-11 cm/s (sub-millimetre motion) for ever, and a maximum kept every trouser fold settling
+        # for the whole 2 s limit.
+        speed = np.quantile(np.linalg.norm(data.qvel[dof], axis=1), SETTLE_QUANTILE)
         quiet = quiet + 1 if speed < config.settle_speed_m_s else 0
     check_stable(data, warnings_before)
-    if scene.arm is not None:
-        scene.arm.home(data)
+    for arm in scene.arms:
+        arm.home(data)
     # After mj_step the positions MuJoCo reports lag the state by one step; a forward pass makes what the
     # oracle and the metrics read a function of the state alone, so a restored state reads the same.
     mujoco.mj_forward(model, data)
-    return PrimitiveReport(vertex, sim_steps + settle_steps, settle_steps, time.perf_counter() - started, max_strain)
+    return PrimitiveReport(carries[0].vertex, sim_steps + settle_steps, settle_steps, time.perf_counter() - started,
+                           max_strain, tuple(c.vertex for c in carries))
 
 
-def _close_fingers(scene: Scene, positions: np.ndarray, vertex: int, radius_m: float) -> None:
+def _arc_length(start: np.ndarray, end: np.ndarray, lift_m: float) -> float:
+    """Length of the carry's half ellipse (Ramanujan's approximation)."""
+    a, b = max(fold_radius(start, end), 1e-6), max(lift_m, 1e-6)
+    return float(0.5 * np.pi * (3 * (a + b) - np.sqrt((3 * a + b) * (a + 3 * b))))
+
+
+def _close_fingers(scene: Scene, hand, positions: np.ndarray, vertex: int, radius_m: float) -> None:
     """Pinches the cloth: the grasped vertex and every vertex within `radius_m` of it (all layers of a
     stack there) are held at their current offsets from the gripper, as a parallel gripper's pads hold a
-    patch. One held vertex lets the cloth pivot about it: a two-layer flap hung from one vertex turned
-    and crumpled in a triangle fold."""
+    patch (radius 0, the default: the vertex alone, as SoftGym's pickers do)."""
     import mujoco
 
     model, data = scene.model, scene.data
     mujoco.mj_kinematics(model, data)   # the gripper was just moved: bring its pose up to date
     distance = np.linalg.norm(positions - positions[vertex], axis=1)
     patch = [vertex] + [int(v) for v in np.argsort(distance, kind="stable")
-                        if v != vertex and distance[v] <= radius_m][:len(scene.grasp_eq_ids) - 1]
-    grip_pos = data.xpos[scene.gripper_body_id]
-    grip_rot = data.xmat[scene.gripper_body_id].reshape(3, 3)
-    for eq_id, v in zip(scene.grasp_eq_ids, patch):
+                        if v != vertex and distance[v] <= radius_m][:len(hand.eq_ids) - 1]
+    grip_pos = data.xpos[hand.body_id]
+    grip_rot = data.xmat[hand.body_id].reshape(3, 3)
+    for eq_id, v in zip(hand.eq_ids, patch):
         model.eq_obj2id[eq_id] = scene.vertex_body_ids[v]
         # Anchors: the vertex's offset in the gripper's frame, and the vertex body's origin (data[3:6]);
         # never the compile-time ones, which would pull the vertex somewhere else.
@@ -216,15 +276,15 @@ def _stack_top(positions: np.ndarray, point: np.ndarray, radius_m: float) -> flo
     return float(positions[near, 2].max()) if near.any() else 0.0
 
 
-def _move_gripper(scene: Scene, target: np.ndarray, velocity: np.ndarray, teleport: bool = False) -> None:
-    if scene.arm is None:
-        scene.data.mocap_pos[scene.mocap_id] = target
+def _move_gripper(scene: Scene, hand, target: np.ndarray, velocity: np.ndarray, teleport: bool = False) -> None:
+    if hand.arm is None:
+        scene.data.mocap_pos[hand.mocap_id] = target
     elif teleport:
         import mujoco
-        scene.arm.move_to(scene.data, target)
+        hand.arm.move_to(scene.data, target)
         mujoco.mj_forward(scene.model, scene.data)
     else:
-        scene.arm.control(scene.data, target, velocity)
+        hand.arm.control(scene.data, target, velocity)
 
 
 def check_stable(data, warnings_before: list[int]) -> None:

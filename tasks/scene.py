@@ -53,6 +53,16 @@ def triangle_areas(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
 
 
+@dataclass
+class Hand:
+    """One gripper: the body the grasp constraints pull on, their equality ids, and its arm (None for a picker)."""
+    body_name: str
+    body_id: int
+    eq_ids: np.ndarray
+    arm: object | None
+    mocap_id: int = -1
+
+
 class Scene:
     """A compiled scene with handles to what the primitive and the observations need."""
 
@@ -95,25 +105,34 @@ class Scene:
                                         thickness=material.thickness_m, elastic2d=material.elastic2d, damping=material.damping)
         cloth.contact.set_attributes(condim=3, friction=[material.friction], selfcollide="auto" if material.self_collision else "none")
 
-        self.arm = None
-        if mode == "picker":
-            picker = root.worldbody.add("body", name="picker", mocap=True, pos=[0, 0, 0.4])
-            picker.add("geom", type="sphere", size=[0.012], contype=0, conaffinity=0,
-                       group=ROBOT_GEOM_GROUP, rgba=[0.9, 0.3, 0.2, 1])
-            gripper_name = "picker"
-        else:
-            from tasks.arm import KinovaArm
-            self.arm = KinovaArm()
-            self.arm.attach(root)
+        # Two hands, as the paper's two pickers: a sub-task the paper folds with both (a towel's edge, a
+        # garment's hem or leg) is one two-handed move; every other move uses hand 0 alone.
+        self.arms = []
+        gripper_names = []
+        for hand, (y, yaw) in enumerate(((-0.45, np.pi / 2), (0.45, -np.pi / 2))):
+            if mode == "picker":
+                name = "picker" if hand == 0 else f"picker_{hand}"
+                picker = root.worldbody.add("body", name=name, mocap=True, pos=[0.1 * hand, 0, 0.4])
+                picker.add("geom", type="sphere", size=[0.012], contype=0, conaffinity=0,
+                           group=ROBOT_GEOM_GROUP, rgba=[0.9, 0.3, 0.2, 1])
+                gripper_names.append(name)
+            else:
+                from tasks.arm import KinovaArm
+                # Hand 0 beside the table's near edge, hand 1 facing it from the far edge.
+                arm = KinovaArm(base_pos=(0.0, y, 0.0), base_yaw=yaw, name="jaco_arm" if hand == 0 else f"jaco_arm_{hand}")
+                arm.attach(root)
+                self.arms.append(arm)
+                gripper_names.append(arm.GRIP_BODY)
+        if mode == "arm":
             for geom in root.find_all("geom"):
                 if geom.name != "table" and geom.parent is not root.worldbody:
                     geom.group = ROBOT_GEOM_GROUP
-            gripper_name = KinovaArm.GRIP_BODY
         # The fingers: one stiff connect per pinched vertex (time constant = 2 steps: the default one lets
-        # a grasped vertex lag ~1 cm). Slot 0 holds the vertex nearest the pick point.
-        for slot in range(GRASP_SLOTS):
-            root.equality.add("connect", name=f"grasp_{slot}", body1=gripper_name, body2="cloth_0",
-                              anchor=[0, 0, 0], active=False, solref=[2 * config.timestep_s, 1.0])
+        # a grasped vertex lag ~1 cm). Slot 0 of a hand holds the vertex nearest its pick point.
+        for hand, gripper_name in enumerate(gripper_names):
+            for slot in range(GRASP_SLOTS):
+                root.equality.add("connect", name=f"grasp_{hand}_{slot}", body1=gripper_name, body2="cloth_0",
+                                  anchor=[0, 0, 0], active=False, solref=[2 * config.timestep_s, 1.0])
 
         self.mjcf_root = root
         self.model = mujoco.MjModel.from_xml_string(root.to_xml_string(), assets=root.get_assets())
@@ -122,16 +141,21 @@ class Scene:
         self.flex_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_FLEX, "cloth")
         start, count = m.flex_vertadr[self.flex_id], m.flex_vertnum[self.flex_id]
         self.vertex_body_ids = m.flex_vertbodyid[start:start + count].copy()
-        self.grasp_eq_ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, f"grasp_{slot}")
-                                      for slot in range(GRASP_SLOTS)])
-        self.grasp_eq_id = int(self.grasp_eq_ids[0])
-        self.gripper_body_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, gripper_name)
-        self.mocap_id = int(m.body_mocapid[self.gripper_body_id]) if mode == "picker" else -1
+        self.hands = [Hand(body, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body),
+                           np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, f"grasp_{hand}_{slot}")
+                                     for slot in range(GRASP_SLOTS)]),
+                           self.arms[hand] if self.arms else None)
+                      for hand, body in enumerate(gripper_names)]
+        for hand in self.hands:
+            hand.mocap_id = int(m.body_mocapid[hand.body_id])
+        self.grasp_eq_ids = np.concatenate([hand.eq_ids for hand in self.hands])
+        self.grasp_eq_id = int(self.hands[0].eq_ids[0])     # hand 0's first slot: the vertex it picked
+        self.arm = self.arms[0] if self.arms else None
         self.table_depth = config.camera_height_m
         self._renderers: dict[tuple[int, int], object] = {}
-        if self.arm is not None:
-            self.arm.bind(m, self.data)
-            self.arm.home(self.data)
+        for arm in self.arms:
+            arm.bind(m, self.data)
+            arm.home(self.data)
         mujoco.mj_forward(m, self.data)
 
     # -- state ---------------------------------------------------------------------------------------
