@@ -1,4 +1,4 @@
-"""The `bench` command: list, show, run, capacity, report, speed.
+"""The `bench` command: list, show, run, validate, capacity, report, speed.
 
 Importing this module imports nothing heavy (no torch, no MuJoCo rendering, no ray): every sub-command
 imports what it needs when it runs, so `bench list` and `bench --help` stay fast.
@@ -87,6 +87,17 @@ def _parser() -> argparse.ArgumentParser:
     report = commands.add_parser("report", help="paper-style tables and figures from run folders")
     report.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
     report.add_argument("--out", default="reports", help="output folder (default reports/)")
+
+    validate = commands.add_parser("validate", help="run the probe policies and write the success rule's validity "
+                                                    "table (reports/validity.md, .tex)")
+    validate.add_argument("--families", type=_csv, default=None, help="comma-separated (default: all five)")
+    validate.add_argument("--splits", type=_csv, default=None, help=f"comma-separated (default: {','.join(SPLITS)})")
+    validate.add_argument("--mode", default="arm", help=f"one of {', '.join(MODES)} (default arm)")
+    validate.add_argument("--instances", type=int, default=None,
+                          help="instances per cell for every probe (default: 50 for noisy-oracle at 3 mm, 20 others)")
+    validate.add_argument("--workers", type=int, default=None, help="worker processes (default: CPU count)")
+    validate.add_argument("--runs-root", default="runs", help="probe runs go to RUNS_ROOT/validate/ (default runs)")
+    validate.add_argument("--out", default="reports", help="folder for validity.md and validity.tex (default reports/)")
 
     speed = commands.add_parser("speed", help="simulator speed per family and mode")
     speed.add_argument("--families", type=_csv, default=FAMILIES, help="comma-separated (default: all five)")
@@ -196,6 +207,29 @@ def _report(args: argparse.Namespace, command: str) -> int:
     return 0
 
 
+def _validate(args: argparse.Namespace, command: str) -> int:
+    from benchmark.runner import RunError, RunStopped
+    from benchmark.validate import ValidateOptions, validate
+
+    if args.families is not None:
+        _check(args.families, FAMILIES, "family")
+    if args.splits is not None:
+        _check(args.splits, SPLITS, "split")
+    _check([args.mode], MODES, "mode")
+    if args.instances is not None and args.instances < 1:
+        raise UsageError(f"--instances must be >= 1, got {args.instances}")
+    options = ValidateOptions(families=args.families, splits=args.splits, mode=args.mode, instances=args.instances,
+                              workers=args.workers, runs_root=args.runs_root, out=args.out, command=command)
+    try:
+        met, _ = validate(options, sys.stdout)
+    except RunError as error:
+        raise UsageError(str(error)) from None
+    except RunStopped as error:
+        print(f"bench: {error}", file=sys.stderr)
+        return 1
+    return 0 if met else 1
+
+
 def _speed(args: argparse.Namespace) -> int:
     _check(args.families, FAMILIES, "family")
     _check(args.modes, MODES, "mode")
@@ -226,6 +260,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _capacity(args)
         if args.command == "report":
             return _report(args, command)
+        if args.command == "validate":
+            return _validate(args, command)
         return _speed(args)
     except UsageError as error:
         print(f"bench {args.command}: error: {error}", file=sys.stderr)

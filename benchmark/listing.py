@@ -17,7 +17,7 @@ def describe() -> dict:
         families.append({
             "family": family_id,
             "cloth": family.cloth_kind,
-            "lift_m": family.lift_m,
+            "paper_lift_m": family.lift_m,
             "rotation_deg": list(family.rotation_deg),
             "subtasks": [{"id": s.id, "role": s.role, "moves": [[m.pick, m.target, m.gamma] for m in s.moves]}
                          for s in subtasks.values()],

@@ -52,7 +52,8 @@ class SubTask:
 class Family:
     id: str
     cloth_kind: str
-    lift_m: float
+    lift_m: float     # the paper's lift height, for reference: our carry turns the flap about its fold line,
+    # its apex half the fold distance (tasks.primitive.carry_path), which the paper's fixed lift is not
     rotation_deg: tuple[float, float]
     subtasks: dict[str, SubTask]
     sequence: Callable[[str, np.random.Generator], tuple[str, ...]]

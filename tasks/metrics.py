@@ -129,14 +129,16 @@ def layer_penetration(before: np.ndarray, after: np.ndarray, spacing_m: float, m
     """Fraction of the folded flap that ended up *below* the layer it was laid on, after one move.
 
     The flap is what moved more than three grid spacings (the vertices right at the crease, where the layers
-    necessarily meet, are left out), the base what moved less than half of one. A flap
+    necessarily meet, are left out), the base what moved less than half of one (in 3-D). A flap
     vertex overlapping a base vertex in the top-down view (closer than half a spacing) must lie at least
     `min_separation_m` (a vertex radius) above it: self-collision keeps layers two radii apart, and
     without it the flap sinks into or below the base (25-50 % below, REFERENCE section 6).
     """
     displacement = np.linalg.norm(after[:, :2] - before[:, :2], axis=1)
     flap = np.nonzero(displacement > 3 * spacing_m)[0]
-    base = np.nonzero(displacement < 0.5 * spacing_m)[0]
+    # The base stayed where it was in 3-D: the loop of a crease rises in place (2.4 cm in a two-handed
+    # half fold) and the flap beside it is lower, which is no penetration.
+    base = np.nonzero(np.linalg.norm(after - before, axis=1) < 0.5 * spacing_m)[0]
     if len(flap) == 0 or len(base) == 0:
         return 0.0
     gaps = np.linalg.norm(after[flap, None, :2] - after[None, base, :2], axis=2)

@@ -55,9 +55,11 @@ SETTLE_QUANTILE = 0.95
 class PrimitiveConfig:
     grasp_threshold_m: float = 0.02
     grasp_radius_m: float = 0.0        # pinch every vertex within this distance of the grasped one
-    carry_speed_m_s: float = 0.5        # mean speed along the arc; 0.8 is 30 % faster but overstretches (39 %) a triangle fold
+    # Mean speed along the arc. At 0.5 m/s a two-handed trouser-leg fold came down so fast that 20-39 % of
+    # the leg ended under the other leg's edge (no continuous collision detection for flex); 0.3 m/s: 0-3 %.
+    carry_speed_m_s: float = 0.4
     min_carry_s: float = 0.35
-    place_clearance_m: float = 0.006    # lower the grasped vertex onto, not into, the layer beneath
+    place_clearance_m: float = 0.012    # lower the grasped vertex onto, not into, the layer beneath (2 radii)
     min_lift_m: float = 0.03            # the apex of a very short carry (the default apex is the fold radius)
     stack_radius_m: float = 0.02        # the cloth within this distance (top-down) of the place point is "beneath"
     hold_steps: int = 10                # let the cloth follow before opening

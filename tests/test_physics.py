@@ -1,13 +1,13 @@
 """Physical sanity of every family's oracle episode, determinism of every registered task, instability.
 
 Bounds (also in the README):
-- no folded layer passes through another: after every move at most 5 % of the flap (measured 0-3.1 %
-  over 30 instances: a vertex or two near the crease) lies less than one vertex radius above a base
-  vertex it covers; without self-collision it is 25-100 %;
-- edge strain |l/l0 - 1| stays below 12 % during every carry (measured 4-10 %) and 10 % at rest after
-  the episode (measured 0.4-5 %);
+- no folded layer passes through another: after every move at most 5 % of the flap (measured 0-4 %
+  over 3 instances of each family: a vertex or two near the crease) lies less than one vertex radius
+  above a base vertex it covers; without self-collision it is 25-100 %;
+- edge strain |l/l0 - 1| stays below 20 % during every carry (measured 2-18 %, the most in a two-handed
+  trouser-leg fold, at the held vertices) and 10 % at rest after the episode;
 - nothing sinks through the table: every vertex centre stays above -radius (its sphere touches the top);
-- the picked keypoint is within 1 cm of its place point when the gripper opens;
+- each hand's picked keypoint is within 1 cm of its place point when the grippers open;
 - no MuJoCo warning in any step.
 """
 from __future__ import annotations
@@ -19,11 +19,12 @@ import tasks  # noqa: F401  (chooses the headless GL backend before mujoco loads
 from tasks import suite
 from tasks.env import FoldingEnv, TaskSpec
 from tasks.families import FAMILY_IDS
+from tasks.fidelity import ideal_fold, silhouette_agreement
 from tasks.metrics import edge_strain, layer_penetration
-from tasks.primitive import InvalidActionError, PickPlace
+from tasks.primitive import InvalidActionError, PickPlace, hands_of
 from tasks.scene import MODES, ClothMaterial, SceneConfig
 
-CARRY_STRAIN_BOUND = 0.12
+CARRY_STRAIN_BOUND = 0.20
 PENETRATION_BOUND = 0.05
 REST_STRAIN_BOUND = 0.10
 LANDING_BOUND_M = 0.01
@@ -35,7 +36,7 @@ class ReleaseProbe:
     def __init__(self, env: FoldingEnv):
         import mujoco
         self.env, self.at_release, self._step = env, [], mujoco.mj_step
-        self._was_active = False
+        self._was_active, self._held = False, []
 
     def __enter__(self):
         import mujoco
@@ -43,10 +44,10 @@ class ReleaseProbe:
 
         def step(model, data):
             scene = probe.env.scene
-            active = bool(data.eq_active[scene.grasp_eq_id])
-            if probe._was_active and not active:
-                probe.at_release.append(data.xpos[model.eq_obj2id[scene.grasp_eq_id]].copy())
-            probe._was_active = active
+            held = [hand.eq_ids[0] for hand in scene.hands if data.eq_active[hand.eq_ids[0]]]
+            if probe._was_active and not held:
+                probe.at_release.append([data.xpos[model.eq_obj2id[eq]].copy() for eq in probe._held])
+            probe._was_active, probe._held = bool(held), held
             probe._step(model, data)
         mujoco.mj_step = step
         return self
@@ -79,7 +80,7 @@ def oracle_episode(request):
             before = env.cloth_positions()
             action = env.oracle_action()
             timestep = env.step(action)
-            moves.append((before, env.cloth_positions(), action.validated()))
+            moves.append((before, env.cloth_positions(), action))
     yield env, moves, probe.at_release
     env.close()
 
@@ -116,7 +117,10 @@ def test_picked_keypoint_reaches_its_target(oracle_episode):
     env, moves, at_release = oracle_episode
     assert len(at_release) == len(moves)
     for (_, _, action), released in zip(moves, at_release):
-        assert np.linalg.norm(released[:2] - action.place[:2]) < LANDING_BOUND_M
+        places = [hand.place for hand in hands_of(action)]
+        assert len(released) == len(places)
+        for point in released:   # each hand's vertex at its own place (which hand took which is the scene's)
+            assert min(np.linalg.norm(point[:2] - place[:2]) for place in places) < LANDING_BOUND_M
 
 
 def test_self_collision_is_what_keeps_layers_apart():
@@ -186,7 +190,7 @@ def test_arm_mode_episode_folds_like_the_picker():
         before = env.cloth_positions()
         env.step(action)
     assert env.failure is None
-    assert np.linalg.norm(probe.at_release[0][:2] - action.validated().place[:2]) < LANDING_BOUND_M
+    assert np.linalg.norm(probe.at_release[0][0][:2] - action.validated().place[:2]) < LANDING_BOUND_M
     assert layer_penetration(before, env.cloth_positions(), env.cloth.spacing, env.scene_config.material.radius_m) <= PENETRATION_BOUND
     env.close()
 
@@ -195,7 +199,7 @@ def test_oracle_sees_a_vertex_pressed_into_the_table_on_the_table_top():
     import mujoco
     env = FoldingEnv(TaskSpec("corner", 0, "seen", "picker"))
     env.reset()
-    vertex = env.cloth.keypoints[env.plan[0].move.pick]
+    vertex = env.cloth.keypoints[env.plan[0].moves[0].pick]
     body = env.scene.vertex_body_ids[vertex]
     # Slide joints are relative to the compiled rest position: push this vertex just below the table top.
     z_joint = env.scene.model.jnt_qposadr[env.scene.model.body_jntadr[body]] + 2
@@ -205,3 +209,51 @@ def test_oracle_sees_a_vertex_pressed_into_the_table_on_the_table_top():
     action = env.oracle_action().validated()   # would raise InvalidActionError for z < 0
     assert action.pick[2] == 0.0
     env.close()
+
+
+# ---------------------------------------------------------------------------------------------------
+# Fold fidelity: the oracle's folds against the ideal (paper) folds of the flat mesh (tasks.fidelity)
+# ---------------------------------------------------------------------------------------------------
+# Measured on instance 1 of each family (picker mode) and on instances 0-2 in the README's table;
+# bounds leave a margin for other instances. Multi-layer folds are the weak spot: the towel's second
+# diagonal fold ends as a 5 cm tent over 4 layers, and folding a stack drags the layer beneath.
+SILHOUETTE_IOU = {"corner": 0.8, "triangle": 0.8, "half": 0.75, "tshirt": 0.75, "trousers": 0.65}
+STAY_MEAN_BOUND_M = 0.016      # mean displacement of the cloth beyond the fold line (more than 2 spacings)
+STACK_ALLOWANCE_M = 0.04       # above the ideal stack of `layers` x 2 radii (trousers: 6.0 cm, its loop)
+
+
+def _subtasks(env: FoldingEnv):
+    return [p.subtask for p in env.plan if p.move_index == 0]
+
+
+def test_final_silhouette_matches_the_ideal_fold(oracle_episode):
+    env, moves, _ = oracle_episode
+    ideal, _ = ideal_fold(moves[0][0], env.cloth.keypoints, env.spec.family, _subtasks(env), env.cloth.spacing)
+    iou, area = silhouette_agreement(moves[-1][1], ideal, env.cloth.triangles)
+    assert iou >= SILHOUETTE_IOU[env.spec.family] and 0.85 <= area <= 1.2, (iou, area)
+
+
+def test_the_cloth_beyond_the_fold_line_stays_put(oracle_episode):
+    env, moves, _ = oracle_episode
+    for before, after, action in moves:
+        hand = hands_of(action)[0]
+        normal = hand.place[:2] - hand.pick[:2]
+        beyond = (before[:, :2] - 0.5 * (hand.pick[:2] + hand.place[:2])) @ normal > 2 * env.cloth.spacing * np.linalg.norm(normal)
+        if beyond.any():
+            assert np.linalg.norm(after[beyond] - before[beyond], axis=1).mean() < STAY_MEAN_BOUND_M
+
+
+def test_stack_height_is_bounded_by_the_number_of_layers(oracle_episode):
+    env, moves, _ = oracle_episode
+    _, layers = ideal_fold(moves[0][0], env.cloth.keypoints, env.spec.family, _subtasks(env), env.cloth.spacing)
+    radius = env.scene_config.material.radius_m
+    assert moves[-1][1][:, 2].max() < 2 * radius * layers.max() + STACK_ALLOWANCE_M
+
+
+def test_ideal_fold_of_a_half_fold_is_half_the_cloth_in_two_layers():
+    env = FoldingEnv(TaskSpec("half", 0, "seen", "picker"))
+    flat = env.cloth.vertices
+    ideal, layers = ideal_fold(flat, env.cloth.keypoints, "half", _subtasks(env), env.cloth.spacing)
+    from tasks.metrics import top_down_mask
+    area = top_down_mask(ideal, env.cloth.triangles).sum() / top_down_mask(flat, env.cloth.triangles).sum()
+    assert area == pytest.approx(0.5, abs=0.05) and layers.max() == 2

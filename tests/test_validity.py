@@ -42,7 +42,7 @@ def _states():
     rng = np.random.default_rng(3)
     before = rng.uniform(-0.15, 0.15, (100, 3))
     oracle = before.copy()
-    oracle[:20, :2] += 0.08          # the move folds 20 vertices 8 cm over
+    oracle[:20, 0] += 0.08           # the move folds 20 vertices 8 cm over
     return before, oracle
 
 
@@ -117,7 +117,7 @@ def test_oracle_branch_is_the_move_itself_and_leaves_no_trace(mode):
         branched = []
         for _ in range(2):
             if branch:
-                branched.append(env.oracle_branch(env.save_state(), (env.current().move,))[0])
+                branched.append(env.oracle_branch(env.save_state(), env.current().moves)[0])
             env.step(env.oracle_action())
             if branch:
                 assert branched[-1].tobytes() == env.cloth_positions().tobytes()
