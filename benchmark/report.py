@@ -20,6 +20,7 @@ from benchmark.tables import (
     NO_VALUE,
     InstructionCounts,
     Run,
+    rule_notes,
     demos_text,
     resolve_instruction_counts,
     table_one,
@@ -73,11 +74,14 @@ def _differences_section(runs: list[Run]) -> list[str]:
         f"- Simulator: MuJoCo flex cloth{mujoco_text} instead of SoftGym on NVIDIA FleX.",
         "- Garments: procedurally generated T-shirt and trousers meshes with randomised proportions instead of "
         "CLOTH3D garments.",
-        "- Success rule: judged on the final state only, counting only episodes in which the policy acted; an "
-        "episode succeeds when the mean particle position error against the oracle's own rollout from the same "
-        "initial state is below 0.0125 m. The paper's public code compares after every step and also credits "
-        "steps executed by the oracle, which inflates scores. Mask IoU > 0.9 against the oracle rollout (the "
-        "paper's real-robot metric) is reported alongside in Table II-b.",
+        "- Success rule (Table II): each move the policy executed is scored against the oracle's move from the "
+        "very state the policy acted on, over the vertices that move is meant to move, as the summaries record "
+        "it (" + "; ".join(rule_notes(runs, "success")) + "); `bench validate` (validity.md) shows it passes "
+        "the oracle with 1.5-3 mm of noise and fails doing nothing, skipping a move, the mirrored sub-task and "
+        "a fold 3 cm off. The paper's rule (final mean particle error against the oracle's own rollout < "
+        "0.0125 m) is Table II-b; its public code also compares after every step and credits steps executed "
+        "by the oracle, which inflates scores. Mask IoU > 0.9 (the paper's real-robot metric) is Table II-c.",
+        "- Hands: two-handed steps where the paper moves two pickers at once; in arm mode two Kinova Jaco arms.",
     ]
     for key, label, paper, show in (
         ("text_encoder", "Text encoder", "the paper uses a frozen CLIP text encoder; its public code uses RN50", str),

@@ -31,6 +31,7 @@ SPLIT_TITLES = {
 }
 
 NO_VALUE = "—"  # printed for cells with no data; never a number we did not measure
+PRIVILEGED_MARK = "†"
 
 InstructionCounts = Union[Mapping[str, Mapping[str, int]], Callable[[], Mapping[str, Mapping[str, int]]]]
 
@@ -124,8 +125,25 @@ def _runs_in_split(runs: list[Run], split: str) -> list[Run]:
     return [run for run in runs if any(run.row(family, split) for family in FAMILIES)]
 
 
+def _policy_text(run: Run) -> str:
+    """The policy's name, its options, and a dagger when it read the true simulator state."""
+    options = "".join(f" {k}={v}" for k, v in run.summary.get("policy_options", {}).items())
+    return f"{run.policy}{options}{PRIVILEGED_MARK if run.summary.get('privileged') else ''}"
+
+
+def rule_notes(runs: list[Run], key: str) -> list[str]:
+    """The text of rule `key` ("success", "paper", "iou") as the summaries record it, one line per variant."""
+    texts: dict[str, list[str]] = {}
+    for run in runs:
+        rule = run.summary["rules"][key]
+        texts.setdefault(f"`{rule['name']}`: {rule['text']}", []).append(run.run_id)
+    if len(texts) == 1:
+        return [next(iter(texts))]
+    return [f"{text} ({', '.join(ids)})" for text, ids in texts.items()]
+
+
 def table_two(runs: list[Run]) -> list[Table]:
-    """Success (main), IoU success, and error/failure tables, grouped by split like the paper."""
+    """Success (headline rule), the paper's rule, IoU success, and error/failure tables, by split like the paper."""
     ident = ["Split", "Run", "Policy", "Demos", "Mode"]
     header_main = list(ident)
     for family in FAMILIES:
@@ -133,6 +151,7 @@ def table_two(runs: list[Run]) -> list[Table]:
     header_plain = ident + [FAMILY_TITLES[f] for f in FAMILIES]
 
     main_rows: list[list[str]] = []
+    paper_rows: list[list[str]] = []
     iou_rows: list[list[str]] = []
     error_rows: list[list[str]] = []
     breaks: set[int] = set()
@@ -141,61 +160,70 @@ def table_two(runs: list[Run]) -> list[Table]:
         if split_runs and main_rows:
             breaks.add(len(main_rows))
         for run in split_runs:
-            lead = [SPLIT_TITLES[split], run.run_id, run.policy, demos_text(run.demos), run.summary["mode"]]
-            main, iou, error = list(lead), list(lead), list(lead)
+            lead = [SPLIT_TITLES[split], run.run_id, _policy_text(run), demos_text(run.demos), run.summary["mode"]]
+            main, paper_rule, iou, error = list(lead), list(lead), list(lead), list(lead)
             for family in FAMILIES:
                 row = run.row(family, split)
                 paper = paper_success(run.policy, run.demos, split, family)
                 if row is None:
-                    main.append(NO_VALUE)
-                    iou.append(NO_VALUE)
-                    error.append(NO_VALUE)
+                    for cells in (main, paper_rule, iou, error):
+                        cells.append(NO_VALUE)
                 else:
                     main.append(_rate_cell(row["successes"], row["episodes"], row["success_rate"], row["ci95"]))
+                    paper_rule.append(_rate_cell(row["paper_successes"], row["episodes"], row["paper_success_rate"],
+                                                 row["paper_ci95"]))
                     iou.append(_rate_cell(row["iou_successes"], row["episodes"], row["iou_success_rate"], row["iou_ci95"]))
                     mean_error = row["mean_error_m"]
                     error_text = NO_VALUE if mean_error is None else f"{1000.0 * mean_error:.1f} mm"
                     error.append(f"{error_text}; {row['failed_episodes']} failed")
                 main.append(NO_VALUE if paper is None else f"{paper:.1f}")
             main_rows.append(main)
+            paper_rows.append(paper_rule)
             iou_rows.append(iou)
             error_rows.append(error)
 
-    success_rule = (
-        "Success: final state only, counting only episodes in which the policy acted; "
-        "mean particle position error against the oracle's own rollout from the same initial state < 0.0125 m."
-    )
+    cells_note = "Cells: success rate (successes/episodes, Wilson 95% CI in %)."
+    privileged_note = (f"{PRIVILEGED_MARK} the policy read the true simulator state (the oracle, the probe policies): "
+                       "a check of the benchmark, not a method.")
     main_notes = [
-        success_rule,
-        "Cells: success rate (successes/episodes, Wilson 95% CI in %).",
+        *(f"Success (headline rule) {text}." for text in rule_notes(runs, "success")),
+        "Episodes count when their plan gives the policy at least one move; failed episodes are non-successes.",
+        cells_note,
         "Columns marked \"paper %\" quote the paper's Table II for the mapped method "
         "(ours → Ours (full method), ours-nograph → Ours (w/o graph), cliport → CLIPort, "
         "foldsformer → Foldsformer) trained with the same number of demonstrations (100 or 1000); "
         f"{NO_VALUE} where the paper has no such number (oracle and random have no paper row; "
         "the paper reports Foldsformer on seen instructions only).",
-        "The paper's success rule differs (see \"Differences from the paper\"), so the paper columns are context, "
-        "not a like-for-like comparison.",
+        "The paper's success rule differs (see Table II-b and \"Differences from the paper\"), so the paper "
+        "columns are context, not a like-for-like comparison.",
+        privileged_note,
     ]
     if _runs_in_split(runs, CUSTOM_SPLIT):
         main_notes.append("Custom instructions: the phrasings of an instruction file given to "
                           "`bench run --instructions FILE`; the paper has no such split.")
     return [
         Table("Table II: success rate per family and split", header_main, main_rows, main_notes, breaks, wide=True),
+        Table("Table II-b: success under the paper's rule (reported alongside)", header_plain, paper_rows,
+              [*(f"The paper's rule {text}." for text in rule_notes(runs, "paper")), cells_note,
+               "`bench validate` (reports/validity.md) shows why it is not the headline rule: it rejects the "
+               "oracle with millimetres of noise and passes policies that fold nothing or the wrong corner."],
+              breaks, wide=True),
         Table(
-            "Table II-b: mask IoU > 0.9 against the oracle rollout (reported alongside)",
+            "Table II-c: mask IoU > 0.9 against the oracle rollout (reported alongside)",
             header_plain,
             iou_rows,
-            ["Cells: IoU success rate (successes/episodes, Wilson 95% CI in %). The paper uses this metric "
+            [*(f"IoU rule {text}." for text in rule_notes(runs, "iou")),
+             "Cells: IoU success rate (successes/episodes, Wilson 95% CI in %). The paper uses this metric "
              "only on the real robot."],
             breaks,
             wide=True,
         ),
         Table(
-            "Table II-c: mean final particle error and failed episodes",
+            "Table II-d: mean final particle error and failed episodes",
             header_plain,
             error_rows,
-            ["Mean over episodes that reported an error; failed episodes (e.g. unstable simulation) count as "
-             "non-successes in Table II."],
+            ["Mean over episodes that reported an error (final state vs the oracle's full rollout); failed "
+             "episodes (e.g. unstable simulation) count as non-successes in Table II."],
             breaks,
             wide=True,
         ),
