@@ -47,12 +47,14 @@ def _parser() -> argparse.ArgumentParser:
     listing = commands.add_parser("list", help="families, sub-tasks, splits (instruction counts), modes")
     listing.add_argument("--json", action="store_true", help="machine-readable output")
 
-    show = commands.add_parser("show", help="render the oracle folding one instance into a GIF")
-    show.add_argument("--family", required=True, help=f"one of {', '.join(FAMILIES)}")
-    show.add_argument("--instance", type=int, required=True)
+    show = commands.add_parser("show", help="render the oracle folding one instance into a GIF "
+                                            "(--finals: every family's final fold in one PNG)")
+    show.add_argument("--family", help=f"one of {', '.join(FAMILIES)} (required unless --finals)")
+    show.add_argument("--instance", type=int, default=0)
+    show.add_argument("--finals", action="store_true", help="one picture of every family's final fold")
     show.add_argument("--split", default="seen", help=f"one of {', '.join(SPLITS)} (default seen)")
     show.add_argument("--mode", default="arm", help=f"one of {', '.join(MODES)} (default arm)")
-    show.add_argument("--out", required=True, help="GIF path, e.g. fold.gif")
+    show.add_argument("--out", required=True, help="GIF path, e.g. fold.gif (a PNG with --finals)")
 
     run = commands.add_parser("run", help="evaluate a policy (resumable; results in runs/<policy>-<mode>-<hash8>)")
     run.add_argument("--policy", required=True, help="oracle, random, an entry point, or package.module:Class")
@@ -135,6 +137,14 @@ def _list(args: argparse.Namespace) -> int:
 
 
 def _show(args: argparse.Namespace) -> int:
+    _check([args.mode], MODES, "mode")
+    if args.finals:
+        if args.instance < 0:
+            raise UsageError(f"--instance must be >= 0, got {args.instance}")
+        print(_lead_module("benchmark.show", "final_folds")(args.out, args.instance, args.mode))
+        return 0
+    if args.family is None:
+        raise UsageError("--family is required (or --finals)")
     _check([args.family], FAMILIES, "family")
     _check([args.split], SPLITS, "split")
     _check([args.mode], MODES, "mode")

@@ -52,3 +52,34 @@ def show(family: str, instance: int, split: str = "seen", mode: str = "arm", out
     if env.failure:
         raise RuntimeError(f"the oracle episode failed: {env.failure} (pictures written up to that point)")
     return written
+
+
+def final_folds(out: str | Path, instance: int = 0, mode: str = "arm", families: tuple[str, ...] | None = None) -> Path:
+    """One picture for people: every family's flat cloth and the oracle's final fold (side camera, robot
+    drawn), and the top-down depth of the final fold as a policy sees it, a column per family."""
+    from PIL import Image
+
+    from tasks.env import FoldingEnv, TaskSpec
+    from tasks.families import FAMILY_IDS
+
+    columns = []
+    for family in families or FAMILY_IDS:
+        env = FoldingEnv(TaskSpec(family, instance, "seen", mode))
+        try:
+            timestep = env.reset()
+            flat = env.scene.render_rgb(size=240)
+            while not timestep.last():
+                timestep = env.step(env.oracle_action())
+            if env.failure:
+                raise RuntimeError(f"the oracle episode of {family} failed: {env.failure}")
+            folded = env.scene.render_rgb(size=240)
+            table = env.scene_config.camera_height_m
+            depth = depth_to_image(timestep.observation.depth, table - 0.05, table)
+            depth = np.asarray(Image.fromarray(depth).resize((240, 240))).astype(np.uint8)
+        finally:
+            env.close()
+        columns.append(np.concatenate([flat, folded, np.repeat(depth[:, :, None], 3, axis=2)], axis=0))
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(np.concatenate(columns, axis=1)).save(out)
+    return out
