@@ -60,8 +60,8 @@ def reference_key(spec: TaskSpec, plan: Sequence[PlannedStep]) -> str:
     return f"{spec.family}/{spec.instance}/{spec.seed}/{spec.stream}/{spec.mode}/{subtasks}/{digest}"
 
 
-def compute_reference(spec: TaskSpec) -> Reference:
-    states, failure = oracle_rollout(spec)
+def compute_reference(spec: TaskSpec, custom_instructions: tuple[Instruction, ...] | None = None) -> Reference:
+    states, failure = oracle_rollout(spec, custom_instructions)
     return Reference([np.asarray(s, dtype=np.float64) for s in states], failure)
 
 
@@ -194,7 +194,7 @@ def run_episode(spec: TaskSpec, policy: Policy, reference: Reference | None = No
     """
     started = time.perf_counter()
     if reference is None:
-        reference = compute_reference(spec)
+        reference = compute_reference(spec, custom_instructions)
     if reference.failure is not None:
         # Nothing to score against: the episode is not run (it would only measure the simulator).
         return failed_record(spec, reference, custom_instructions, "reference",

@@ -92,12 +92,14 @@ def _init_worker(policy_name: str, checkpoint: str | None, custom: tuple[Instruc
 
 def execute_task(task: Task, policy: Any = None, custom: tuple[Instruction, ...] | None = None) -> Any:
     """Runs one task, with the given policy or the worker's own."""
+    if policy is None:
+        custom = _WORKER.get("custom")
     if task.kind == "reference":
-        return compute_reference(task.spec)
+        return compute_reference(task.spec, custom)
     if policy is None:
         if "error" in _WORKER:
             raise RuntimeError(f"the worker could not load the policy: {_WORKER['error']}")
-        policy, custom = _WORKER["policy"], _WORKER["custom"]
+        policy = _WORKER["policy"]
     return run_episode(task.spec, policy, task.reference, custom, task.record_path)
 
 

@@ -30,7 +30,7 @@ from benchmark.episode import POLICY_FAILURE_KINDS, failed_record, reference_key
 from benchmark.executors import EXECUTORS, RAY_MISSING, Executor, RunError, RunStopped, Task, WorkerDied, make_executor
 from benchmark.store import ConfigMismatchError, Reference, ReferenceCache, Store, config_hash
 from benchmark.summary import CUSTOM_SPLIT, make_summary, write_summary
-from tasks.env import TaskSpec, plan_episode
+from tasks.env import TaskSpec, custom_subtasks, plan_episode
 from tasks.families import FAMILY_IDS, SPLITS
 from tasks.instructions import Instruction, InstructionFileError, load_instruction_file
 from tasks.scene import SceneConfig   # episodes run in the default scene; its depth image size goes in the summary
@@ -513,6 +513,28 @@ def _write_summary(prepared: Prepared, records: list[dict], invocations: list[di
     return summary, write_summary(prepared.run_dir, summary)
 
 
+def custom_line_usage(custom: tuple[Instruction, ...], records: list[dict], instances: int) -> list[str]:
+    """How many episodes each line of an instruction file produced; a line that produced none is named."""
+    used: dict[tuple[str, str], int] = {}
+    for record in records:
+        for text in set(record["instructions"]):
+            used[(record["family"], text)] = used.get((record["family"], text), 0) + 1
+    lines = ["instruction file: episodes per line"]
+    unused = 0
+    for number, line in enumerate(custom, start=1):
+        count = used.get((line.family, line.text), 0)
+        unused += count == 0
+        lines.append(f"  line {number} ({line.family}/{line.subtask}): {count} episode{'s' * (count != 1)}"
+                     f"{'  <- not evaluated' if count == 0 else ''}")
+    if unused:
+        needed = max(len(custom_subtasks(f, custom)) * max(sum(1 for i in custom if i.family == f and i.subtask == s)
+                                                           for s in custom_subtasks(f, custom))
+                     for f in {i.family for i in custom})
+        lines.append(f"warning: {unused} line(s) produced no episode; --instances {needed} evaluates every line "
+                     f"(now {instances})")
+    return lines
+
+
 def format_results(prepared: Prepared, records: list[dict], summary: dict, computed: int, summary_path: Path) -> str:
     rules = summary["rules"]
     lines = [f"run {prepared.run_dir}: {len(records)}/{len(prepared.jobs)} episodes, {computed} computed now",
@@ -529,6 +551,8 @@ def format_results(prepared: Prepared, records: list[dict], summary: dict, compu
                      f"{row['failed_episodes']:>7}")
         for reason, count in sorted(row["failure_reasons"].items()):
             lines.append(f"{'':<31}failed: {count} x {reason}")
+    if prepared.custom is not None:
+        lines += custom_line_usage(prepared.custom, records, prepared.options.instances)
     rate = summary["throughput"]
     lines.append(f"throughput: {rate['episodes_per_min']:.2f} episodes/min, {rate['actions_per_min']:.2f} "
                  f"actions/min, wall {rate['wall_s']:.1f} s")

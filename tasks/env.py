@@ -11,7 +11,7 @@ evaluated cloth was ever demonstrated): same spec, same cloth states, bit for bi
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import dm_env
 import numpy as np
@@ -114,22 +114,41 @@ def draw_cloth(spec: TaskSpec) -> tuple[ClothMesh, float, tuple[float, float]]:
     return cloth.transformed(np.radians(angle), shift), angle, shift
 
 
+def custom_subtasks(family: str, custom: tuple[instruction_sets.Instruction, ...]) -> tuple[str, ...]:
+    """The family's sub-tasks that a custom instruction file has lines for, in the family's order."""
+    covered = {i.subtask for i in custom if i.family == family}
+    return tuple(s for s in get_family(family).subtasks if s in covered)
+
+
 def plan_episode(spec: TaskSpec, custom: tuple[instruction_sets.Instruction, ...] | None = None) -> list[PlannedStep]:
-    """Who executes which move, with which instruction (REFERENCE section 2)."""
+    """Who executes which move, with which instruction (REFERENCE section 2).
+
+    With a custom instruction file, instance i of a family is planned around the i-th of the sub-tasks
+    the file covers (cyclically), in a sequence that contains it, and each sub-task with lines takes
+    line (i // covered) % lines: every line is evaluated once the instances reach the file's size.
+    """
     family = get_family(spec.family)
-    split_for_sequence = "seen" if spec.split == "custom" else spec.split
-    subtasks = family.draw_sequence(split_for_sequence, spec.rng(1))
+    if custom is not None:
+        covered = custom_subtasks(spec.family, custom)
+        if not covered:
+            raise ValueError(f"the instruction file has no line for family {spec.family!r}")
+        subtasks = family.draw_sequence_containing(covered[int(spec.instance) % len(covered)], spec.rng(1))
+        round_ = int(spec.instance) // len(covered)
+    else:
+        subtasks = family.draw_sequence("seen" if spec.split == "custom" else spec.split, spec.rng(1))
     rng = spec.rng(2, 0 if spec.split == "custom" else 1 + SPLITS.index(spec.split))
     plan = []
     for subtask in subtasks:
         if custom is not None:
             options = tuple(i for i in custom if i.family == spec.family and i.subtask == subtask.id)
+            text = options[round_ % len(options)].text if options else None
         elif policy_acts(subtask.role, spec.split):
             options = instruction_sets.instructions_for(spec.family, subtask.id, spec.split)
+            text = options[int(rng.integers(len(options)))].text
         else:
             options = ()
         if options:
-            actor, text = "policy", options[int(rng.integers(len(options)))].text
+            actor = "policy"
         else:
             actor, text = "oracle", instruction_sets.canonical_instruction(spec.family, subtask.id)
         plan.extend(PlannedStep(subtask, k, actor, text) for k in range(len(subtask.steps)))
@@ -317,9 +336,11 @@ def _validated(action: Action) -> Action:
     return hands[0] if len(hands) == 1 else TwoHanded(*hands)
 
 
-def oracle_rollout(spec: TaskSpec, **env_kwargs) -> tuple[list[np.ndarray], str | None]:
-    """The oracle's own rollout from the instance's initial state: cloth states after every move."""
-    env = FoldingEnv(replace(spec, split="seen") if spec.split == "custom" else spec, **env_kwargs)
+def oracle_rollout(spec: TaskSpec, custom_instructions: tuple[instruction_sets.Instruction, ...] | None = None,
+                   **env_kwargs) -> tuple[list[np.ndarray], str | None]:
+    """The oracle's own rollout from the instance's initial state: cloth states after every move of the
+    episode's plan (which, for a custom instruction file, depends on the file's sub-tasks)."""
+    env = FoldingEnv(spec, custom_instructions=custom_instructions, **env_kwargs)
     timestep = env.reset()
     states = []
     try:

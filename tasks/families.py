@@ -58,10 +58,17 @@ class Family:
     subtasks: dict[str, SubTask]
     sequence: Callable[[str, np.random.Generator], tuple[str, ...]]
     """Draws the ordered sub-task ids of one instance for a split (the order may be random)."""
+    containing: Callable[[str, np.random.Generator], tuple[str, ...]]
+    """Draws a sequence that contains a given sub-task (a custom instruction file evaluates every line's)."""
 
     def draw_sequence(self, split: str, rng: np.random.Generator) -> tuple[SubTask, ...]:
         check_split(split)
         return tuple(self.subtasks[s] for s in self.sequence(split, rng))
+
+    def draw_sequence_containing(self, subtask: str, rng: np.random.Generator) -> tuple[SubTask, ...]:
+        if subtask not in self.subtasks:
+            raise ValueError(f"unknown {self.id} sub-task {subtask!r}; accepted: {', '.join(self.subtasks)}")
+        return tuple(self.subtasks[s] for s in self.containing(subtask, rng))
 
 
 def check_split(split: str) -> None:
@@ -83,7 +90,7 @@ def _corner_family() -> Family:
     def sequence(split: str, rng: np.random.Generator) -> tuple[str, ...]:
         return tuple(CORNERS[i] for i in rng.permutation(len(CORNERS)))
 
-    return Family("corner", "square", 0.10, (0.0, 40.0), subtasks, sequence)
+    return Family("corner", "square", 0.10, (0.0, 40.0), subtasks, sequence, lambda subtask, rng: sequence("seen", rng))
 
 
 def _triangle_family() -> Family:
@@ -102,7 +109,7 @@ def _triangle_family() -> Family:
         choices = sorted(s.id for s in subtasks.values() if s.role == role)
         return (choices[int(rng.integers(len(choices)))],)
 
-    return Family("triangle", "square", 0.10, (0.0, 40.0), subtasks, sequence)
+    return Family("triangle", "square", 0.10, (0.0, 40.0), subtasks, sequence, lambda subtask, rng: (subtask,))
 
 
 # Half fold: the direction names where the moving half travels ("left": the right half onto the left).
@@ -126,7 +133,7 @@ def _half_family() -> Family:
             return ("down",)
         return (("left", "right", "up")[int(rng.integers(3))],)
 
-    return Family("half", "rectangle", 0.125, (-80.0, 80.0), subtasks, sequence)
+    return Family("half", "rectangle", 0.125, (-80.0, 80.0), subtasks, sequence, lambda subtask, rng: (subtask,))
 
 
 def _tshirt_family() -> Family:
@@ -136,8 +143,9 @@ def _tshirt_family() -> Family:
         "hem_to_shoulders": SubTask("hem_to_shoulders", "oracle", (
             Move("bottom_left", "left_shoulder", 1.1), Move("bottom_right", "right_shoulder", 1.1)), two_handed=True),
     }
-    return Family("tshirt", "tshirt", 0.125, (-40.0, 40.0), subtasks,
-                  lambda split, rng: ("left_sleeve", "right_sleeve", "hem_to_shoulders"))
+    every = ("left_sleeve", "right_sleeve", "hem_to_shoulders")
+    return Family("tshirt", "tshirt", 0.125, (-40.0, 40.0), subtasks, lambda split, rng: every,
+                  lambda subtask, rng: every)
 
 
 def _trousers_family() -> Family:
@@ -159,7 +167,11 @@ def _trousers_family() -> Family:
         side = "right" if split == "unseen-tasks" else "left"
         return (f"{side}_fold", f"waist_to_hem__{side}")
 
-    return Family("trousers", "trousers", 0.15, (-40.0, 40.0), subtasks, sequence)
+    def containing(subtask: str, rng: np.random.Generator) -> tuple[str, ...]:
+        side = subtask.split("_")[0] if subtask.endswith("_fold") else subtask.rsplit("__", 1)[-1]
+        return (f"{side}_fold", f"waist_to_hem__{side}")
+
+    return Family("trousers", "trousers", 0.15, (-40.0, 40.0), subtasks, sequence, containing)
 
 
 _MIRROR_HALF = {"left": "right", "right": "left", "up": "down", "down": "up"}

@@ -240,3 +240,18 @@ def test_loader_refuses_bad_bytes_missing_and_empty_files(tmp_path: Path) -> Non
 def test_file_error_is_a_picklable_value_error() -> None:
     err = pickle.loads(pickle.dumps(InstructionFileError("x.jsonl", 4, "invalid JSON")))
     assert isinstance(err, ValueError) and (err.path, err.line, str(err)) == ("x.jsonl", 4, "x.jsonl:4: invalid JSON")
+
+
+def test_custom_instruction_lines_are_all_evaluated_even_for_sub_tasks_the_seen_split_never_has():
+    from tasks.env import TaskSpec, plan_episode
+    lines = tuple(Instruction(family, subtask, "custom", f"line {k}") for k, (family, subtask) in enumerate([
+        ("corner", "bottom_right"), ("half", "down"), ("half", "left"), ("half", "left"),
+        ("trousers", "right_fold"), ("triangle", "top_right__bottom_right"), ("triangle", "bottom_right__top_right"),
+    ]))
+    used = set()
+    for family in ("corner", "half", "trousers", "triangle"):
+        for instance in range(4):
+            plan = plan_episode(TaskSpec(family, instance, "custom", "picker"), lines)
+            assert any(p.actor == "policy" for p in plan)
+            used |= {(family, p.subtask.id, p.instruction) for p in plan if p.actor == "policy"}
+    assert used == {(i.family, i.subtask, i.text) for i in lines}
