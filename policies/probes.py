@@ -50,18 +50,25 @@ def _each_hand(action, change):
     return change(action)
 
 
-class NoisyOracle(Policy):
-    name = "noisy-oracle"
+class _SeededProbe(Policy):
+    """A privileged probe that draws from the episode's generator, with one length option in millimetres."""
     privileged = True
 
-    def __init__(self, sigma_mm: float = 3.0):
-        if not (np.isfinite(sigma_mm) and sigma_mm >= 0):
-            raise ValueError(f"sigma_mm must be a number >= 0, got {sigma_mm}")
-        self.sigma_m = sigma_mm / 1000.0
+    def __init__(self, option: str, value_mm: float):
+        if not (np.isfinite(value_mm) and value_mm >= 0):
+            raise ValueError(f"{option} must be a number >= 0, got {value_mm}")
         self._rng = episode_rng(0)
 
     def reset(self, seed: int) -> None:
         self._rng = episode_rng(seed)
+
+
+class NoisyOracle(_SeededProbe):
+    name = "noisy-oracle"
+
+    def __init__(self, sigma_mm: float = 3.0):
+        super().__init__("sigma_mm", sigma_mm)
+        self.sigma_m = sigma_mm / 1000.0
 
     def act(self, observation, env=None) -> PolicyOutput:
         def noisy(hand: PickPlace) -> PickPlace:
@@ -108,18 +115,12 @@ class Mirror(Policy):
         return PolicyOutput(env.action_for_moves(other.steps[planned.move_index]), done=_is_last_move(env))
 
 
-class Offset(Policy):
+class Offset(_SeededProbe):
     name = "offset"
-    privileged = True
 
     def __init__(self, offset_mm: float = 30.0):
-        if not (np.isfinite(offset_mm) and offset_mm >= 0):
-            raise ValueError(f"offset_mm must be a number >= 0, got {offset_mm}")
+        super().__init__("offset_mm", offset_mm)
         self.offset_m = offset_mm / 1000.0
-        self._rng = episode_rng(0)
-
-    def reset(self, seed: int) -> None:
-        self._rng = episode_rng(seed)
 
     def act(self, observation, env=None) -> PolicyOutput:
         angle = self._rng.uniform(0.0, 2.0 * np.pi)
