@@ -8,8 +8,8 @@ executed is compared with the oracle's move from the very state the policy acted
 is saved and the oracle's move run on a branch). The vertices that the oracle's move displaces by more
 than `MOVE_RULE.moved_min_m` are the ones the move is meant to move; the move succeeds when their mean
 distance from the oracle's result is below `moved_error_m` and the mean distance of all the other vertices
-is below `rest_error_m`. The episode succeeds when the policy executed at least one move, nothing failed
-and every policy move succeeded. Scoring each move from its own start state keeps the error of one move
+is below `rest_error_m` (a move that displaces nothing that far is judged on the rest alone). The episode
+succeeds when the policy executed at least one move, nothing failed and every policy move succeeded. Scoring each move from its own start state keeps the error of one move
 from growing through the later moves (a 3 mm error in a towel's first diagonal fold became 20 mm after
 the second, measured), and scoring the moved part keeps a move that folds a small corner from passing by
 doing nothing.
@@ -82,7 +82,9 @@ def move_score(before: np.ndarray, achieved: np.ndarray, oracle_after: np.ndarra
     error = np.linalg.norm(achieved - oracle_after, axis=1)
     moved_error = float(error[meant].mean()) if meant.any() else 0.0
     rest_error = float(error[~meant].mean()) if (~meant).any() else 0.0
-    ok = bool(meant.any()) and moved_error < rule.moved_error_m and rest_error < rule.rest_error_m
+    # A move the oracle makes without displacing anything by more than moved_min_m (the half fold's middle
+    # step, after its corners) asks only that the cloth end where the oracle's ends: the rest criterion.
+    ok = moved_error < rule.moved_error_m and rest_error < rule.rest_error_m
     return MoveScore(int(meant.sum()), moved_error, rest_error, ok)
 
 
