@@ -174,3 +174,10 @@ def test_bench_run_refuses_a_bad_policy_arg(capsys, tmp_path):
     assert code == 2 and "no option 'colour'" in capsys.readouterr().err
     code = main(["run", "--policy", "noop", "--policy-arg", "colour", "--out", str(tmp_path / "run")])
     assert code == 2 and "KEY=VALUE" in capsys.readouterr().err
+
+
+def test_a_move_that_displaces_nothing_is_judged_on_the_whole_cloth():
+    before, _ = _states()
+    touch_up = before + [0.004, 0.0, 0.0]          # the oracle's move shifts everything by 4 mm only
+    assert move_score(before, before, touch_up).success
+    assert not move_score(before, before + [0.03, 0.0, 0.0], touch_up).success
