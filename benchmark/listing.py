@@ -19,7 +19,9 @@ def describe() -> dict:
             "cloth": family.cloth_kind,
             "paper_lift_m": family.lift_m,
             "rotation_deg": list(family.rotation_deg),
-            "subtasks": [{"id": s.id, "role": s.role, "moves": [[m.pick, m.target, m.gamma] for m in s.moves]}
+            # One entry per environment step: a two-handed step lists both hands' moves.
+            "subtasks": [{"id": s.id, "role": s.role,
+                          "steps": [[[m.pick, m.target, m.gamma] for m in step] for step in s.steps]}
                          for s in subtasks.values()],
             "instructions": {split: len(instructions.instruction_set(family_id, split)) for split in SPLITS},
         })
@@ -32,8 +34,8 @@ def format_listing(listing: dict) -> str:
         counts = "".join(f"{family['instructions'][s]:>21}" for s in listing["splits"])
         lines.append(f"{family['family']:<10}{family['cloth']:<11}{counts}")
         for subtask in family["subtasks"]:
-            moves = ", ".join(f"{p}->{t} (gamma {g})" for p, t, g in subtask["moves"])
+            moves = ", ".join(" & ".join(f"{p}->{t} (gamma {g})" for p, t, g in step) for step in subtask["steps"])
             lines.append(f"    {subtask['id']:<26}{subtask['role']:<8}{moves}")
     lines.append("")
-    lines.append("modes: " + ", ".join(listing["modes"]) + "   (arm: Kinova arm with IK, the default; picker: floating gripper)")
+    lines.append("modes: " + ", ".join(listing["modes"]) + "   (arm: two Kinova arms with IK, the default; picker: two floating grippers); a & b: both hands at once")
     return "\n".join(lines)
