@@ -18,11 +18,12 @@ from benchmark.render import render_latex, render_markdown
 from benchmark.summary import load_summary
 from benchmark.tables import (
     NO_VALUE,
+    PRIVILEGED_MARK,
     InstructionCounts,
     Run,
-    rule_notes,
     demos_text,
     resolve_instruction_counts,
+    rule_notes,
     table_one,
     table_three,
     table_two,
@@ -106,6 +107,8 @@ def _label_runs(runs: list[Run]) -> None:
     """Legend labels 'policy (N demos)'; add the folder name where two runs would look the same."""
     for run in runs:
         run.label = run.policy if run.demos is None else f"{run.policy} ({run.demos} demos)"
+        if run.summary.get("privileged"):
+            run.label += f" {PRIVILEGED_MARK}"
     labels = [run.label for run in runs]
     for run in runs:
         if labels.count(run.label) > 1:

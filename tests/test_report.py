@@ -252,3 +252,17 @@ def test_report_stats_capacity_import_without_torch() -> None:
             "bad = [m for m in ('torch', 'matplotlib') if m in sys.modules]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])
+
+
+def test_privileged_policies_and_the_rules_are_marked_from_the_summary(tmp_path: Path) -> None:
+    records = [_episode("corner", "seen", True, paper=False)]
+    run = make_summary(policy="noisy-oracle", mode="arm", config_hash="c0ffee", versions={}, command="bench run",
+                       episodes=records, throughput={"episodes_per_min": 1.0, "actions_per_min": 4.0, "wall_s": 60.0},
+                       privileged=True, policy_options={"sigma_mm": "3"},
+                       rules={"success": {"name": "rule-x", "text": "a made-up rule"},
+                              "paper": {"name": "paper-final", "text": "the paper's"},
+                              "iou": {"name": "iou-final", "text": "IoU"}})
+    build_reports([write_summary(tmp_path / "run", run).parent], tmp_path / "out", REPORT_COMMAND, instruction_counts={})
+    table = (tmp_path / "out" / "table2.md").read_text()
+    assert "| noisy-oracle sigma_mm=3† |" in table and "`rule-x`: a made-up rule" in table
+    assert "100.0% (1/1" in table and "0.0% (0/1" in table   # headline and paper's rule differ here
