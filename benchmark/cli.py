@@ -100,6 +100,8 @@ def _parser() -> argparse.ArgumentParser:
     validate.add_argument("--workers", type=int, default=None, help="worker processes (default: CPU count)")
     validate.add_argument("--runs-root", default="runs", help="probe runs go to RUNS_ROOT/validate/ (default runs)")
     validate.add_argument("--out", default="reports", help="folder for validity.md and validity.tex (default reports/)")
+    validate.add_argument("--tables-only", action="store_true",
+                          help="rebuild the tables from the finished probe runs without simulating")
 
     speed = commands.add_parser("speed", help="simulator speed per family and mode")
     speed.add_argument("--families", type=_csv, default=FAMILIES, help="comma-separated (default: all five)")
@@ -229,7 +231,8 @@ def _validate(args: argparse.Namespace, command: str) -> int:
     if args.instances is not None and args.instances < 1:
         raise UsageError(f"--instances must be >= 1, got {args.instances}")
     options = ValidateOptions(families=args.families, splits=args.splits, mode=args.mode, instances=args.instances,
-                              workers=args.workers, runs_root=args.runs_root, out=args.out, command=command)
+                              workers=args.workers, runs_root=args.runs_root, out=args.out, command=command,
+                              tables_only=args.tables_only)
     try:
         met, _ = validate(options, sys.stdout)
     except RunError as error:

@@ -278,7 +278,12 @@ def _one_move(env: FoldingEnv, policy: Policy, timestep, episode: _Episode):
 
 
 def _same_action(a: Action, b: Action) -> bool:
-    a_hands, b_hands = hands_of(a), hands_of(b)
+    try:
+        a_hands, b_hands = hands_of(a), hands_of(b)
+    except InvalidActionError:
+        # The oracle's own action is impossible (the policy dragged a keypoint off the workspace): the
+        # branch will say so (oracle_branch), and the policy's action was surely not the same.
+        return False
     return len(a_hands) == len(b_hands) and all(
         np.array_equal(x.pick, y.pick) and np.array_equal(x.place, y.place) and x.lift_m == y.lift_m
         for x, y in zip(a_hands, b_hands))

@@ -17,7 +17,8 @@ from pathlib import Path
 from typing import TextIO
 
 from benchmark.render import Table, render_latex, render_markdown
-from benchmark.runner import RunOptions, run
+from benchmark.runner import RunError, RunOptions, run
+from benchmark.summary import SummaryError, load_summary
 from benchmark.stats import wilson_interval
 
 
@@ -61,6 +62,7 @@ class ValidateOptions:
     runs_root: str = "runs"
     out: str = "reports"
     command: str = ""
+    tables_only: bool = False           # rebuild the tables from finished probe runs, simulate nothing
 
 
 def validate(options: ValidateOptions, stdout: TextIO) -> tuple[bool, list[Path]]:
@@ -70,6 +72,13 @@ def validate(options: ValidateOptions, stdout: TextIO) -> tuple[bool, list[Path]
     for probe in PROBES:
         instances = options.instances or probe.instances
         folder = Path(options.runs_root) / "validate" / f"{probe.label.replace(' ', '_').replace('=', '')}-{options.mode}-{instances}"
+        if options.tables_only:
+            try:
+                summary = load_summary(folder)
+            except (FileNotFoundError, SummaryError) as error:
+                raise RunError(f"--tables-only needs the finished probe run {folder}: {error}") from None
+            results.append((probe, summary, folder))
+            continue
         run_options = RunOptions(
             policy=probe.policy, policy_options=probe.options, families=options.families, splits=options.splits,
             instances=instances, mode=options.mode, workers=options.workers, out=str(folder), output="quiet",
@@ -80,13 +89,15 @@ def validate(options: ValidateOptions, stdout: TextIO) -> tuple[bool, list[Path]
                      f"{time.perf_counter() - tic:.0f} s) in {folder}\n")
         results.append((probe, result.summary, folder))
     elapsed = time.perf_counter() - started
+    if options.tables_only:   # the time the probe runs took, not this command's
+        elapsed = sum(summary["throughput"]["wall_s"] for _, summary, _ in results)
     tables, all_met = validity_tables(results, options, elapsed)
     out = Path(options.out)
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "validity.md", out / "validity.tex"]
     paths[0].write_text(render_markdown(tables) + f"\nProduced by: `{options.command}`\n", encoding="utf-8")
     paths[1].write_text(render_latex(tables), encoding="utf-8")
-    stdout.write(render_markdown(tables[:1]) + "\n")
+    stdout.write(render_markdown(tables[:1]) + "\n")   # the overview; the cells are in the file
     stdout.write(("all targets met" if all_met else "some targets NOT met") + f"; wrote {paths[0]} and {paths[1]}\n")
     return all_met, paths
 
@@ -115,12 +126,30 @@ def validity_tables(results: list[tuple[Probe, dict, Path]], options: ValidateOp
         "(policies/probes.py), not methods; all but noop read the true simulator state.",
         f"Mode {options.mode}; simulation time of the probe runs {wall / 60:.1f} min (sum of their invocations), "
         f"this command {elapsed_s / 60:.1f} min.",
+        "Probe runs produced by: " + ", ".join(f"`{c}`" for c in dict.fromkeys(summary["command"] for _, summary, _ in results)) + ".",
         "Runs: " + "; ".join(f"{probe.label} -> `{folder}` (config {summary['config_hash'][:8]})"
                              for probe, summary, folder in results) + ".",
     ]
     table = Table("Validity of the success rule: probe policies against their targets", header, rows, notes,
                   breaks, wide=True)
-    return [table], all_met
+    return [overview_table(results), table], all_met
+
+
+def overview_table(results: list[tuple[Probe, dict, Path]]) -> Table:
+    """One line per probe: in how many cells each rule meets the target, and the pooled success rate."""
+    header = ["Probe", "Target", "Cells meeting it: headline rule", "Paper's rule",
+              "All cells pooled: headline rule", "Paper's rule"]
+    rows = []
+    for probe, summary, _ in results:
+        cells = summary["rows"]
+        episodes = sum(r["episodes"] for r in cells)
+        rows.append([probe.label, probe.target,
+                     f"{sum(probe.meets(r['success_rate']) for r in cells)}/{len(cells)}",
+                     f"{sum(probe.meets(r['paper_success_rate']) for r in cells)}/{len(cells)}",
+                     _cell(sum(r["successes"] for r in cells), episodes),
+                     _cell(sum(r["paper_successes"] for r in cells), episodes)])
+    return Table("Validity overview: per probe, the cells that meet the target under each rule", header, rows,
+                 ["A cell is one (family, split); its target applies to its own success rate (table below)."])
 
 
 def _cell(successes: int, episodes: int) -> str:

@@ -181,3 +181,14 @@ def test_a_move_that_displaces_nothing_is_judged_on_the_whole_cloth():
     touch_up = before + [0.004, 0.0, 0.0]          # the oracle's move shifts everything by 4 mm only
     assert move_score(before, before, touch_up).success
     assert not move_score(before, before + [0.03, 0.0, 0.0], touch_up).success
+
+
+def test_an_impossible_oracle_action_is_not_the_policy_s_and_does_not_crash_the_episode():
+    # A random policy dragged the cloth so that the oracle's next pick lay at x = 0.37 m: comparing the
+    # two actions raised and stopped the whole run. Now the comparison says "different", and the branch
+    # records the oracle's failure.
+    from benchmark.episode import _same_action
+    from tasks.primitive import PickPlace
+    inside = PickPlace(np.array([0.1, 0.0, 0.0]), np.array([0.2, 0.0, 0.0]))
+    outside = PickPlace(np.array([0.37, 0.0, 0.0]), np.array([0.2, 0.0, 0.0]))
+    assert _same_action(inside, inside) and not _same_action(inside, outside)
