@@ -119,6 +119,7 @@ def validity_tables(results: list[tuple[Probe, dict, Path]], options: ValidateOp
                          _cell(row["paper_successes"], row["episodes"]), "yes" if paper_met else "no"])
     rules = results[0][1]["rules"] if results else {}
     wall = sum(summary["throughput"]["wall_s"] for _, summary, _ in results)
+    commands = dict.fromkeys(summary["command"] for _, summary, _ in results)
     notes = [
         f"Headline rule `{rules.get('success', {}).get('name', '?')}`: {rules.get('success', {}).get('text', '?')}.",
         f"Paper's rule `{rules.get('paper', {}).get('name', '?')}`: {rules.get('paper', {}).get('text', '?')}.",
@@ -126,7 +127,7 @@ def validity_tables(results: list[tuple[Probe, dict, Path]], options: ValidateOp
         "(policies/probes.py), not methods; all but noop read the true simulator state.",
         f"Mode {options.mode}; simulation time of the probe runs {wall / 60:.1f} min (sum of their invocations), "
         f"this command {elapsed_s / 60:.1f} min.",
-        "Probe runs produced by: " + ", ".join(f"`{c}`" for c in dict.fromkeys(summary["command"] for _, summary, _ in results)) + ".",
+        "Probe runs produced by: " + ", ".join(f"`{command}`" for command in commands) + ".",
         "Runs: " + "; ".join(f"{probe.label} -> `{folder}` (config {summary['config_hash'][:8]})"
                              for probe, summary, folder in results) + ".",
     ]
