@@ -12,7 +12,7 @@ share their oracle references through the runs' reference cache.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
