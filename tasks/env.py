@@ -11,7 +11,7 @@ evaluated cloth was ever demonstrated): same spec, same cloth states, bit for bi
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import dm_env
 import numpy as np
