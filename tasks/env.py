@@ -22,7 +22,7 @@ from tasks.cloth import ClothMesh, make_cloth
 from tasks.families import FAMILY_IDS, SPLITS, Move, SubTask, check_split, get_family, policy_acts
 from tasks.metrics import mean_particle_error
 from tasks.primitive import (Action, InvalidActionError, PickPlace, PrimitiveConfig, PrimitiveReport, TwoHanded,
-                             UnstableSimulationError, check_stable, execute, hands_of)
+                             UnstableSimulationError, check_stable, execute)
 from tasks.scene import MAX_ACTION_HEIGHT_M, MODES, WORKSPACE_HALF_M, Scene, SceneConfig
 
 STREAMS = {"eval": 0, "train": 1}
@@ -89,9 +89,9 @@ class Observation:
 
 @dataclass(frozen=True)
 class SimState:
-    """A saved simulator state (MuJoCo's full integration state plus the arm's IK warm start)."""
+    """A saved simulator state (MuJoCo's full integration state plus every arm's IK warm start)."""
     physics: np.ndarray
-    arm_seed: np.ndarray | None
+    arm_seeds: tuple[np.ndarray, ...]
 
 
 @dataclass
@@ -209,7 +209,7 @@ class FoldingEnv(dm_env.Environment):
             self.failure = str(error)
             return dm_env.termination(0.0, self.observation())
         self.history.append(StepRecord(self._step, planned.subtask.id, planned.actor, planned.instruction,
-                                       _validated(action), report))
+                                       action.validated(), report))
         self._step += 1
         reward = self._reward()
         if self._step == len(self.plan):
@@ -285,15 +285,15 @@ class FoldingEnv(dm_env.Environment):
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
         physics = np.empty(mujoco.mj_stateSize(scene.model, spec))
         mujoco.mj_getState(scene.model, scene.data, physics, spec)
-        return SimState(physics, None if scene.arm is None else scene.arm.warm_start())
+        return SimState(physics, tuple(arm.warm_start() for arm in scene.arms))
 
     def restore_state(self, state: SimState) -> None:
         """Puts the simulator back bit for bit: stepping on from here gives what it gave the first time."""
         import mujoco
         scene = self.scene
         mujoco.mj_setState(scene.model, scene.data, state.physics, mujoco.mjtState.mjSTATE_INTEGRATION)
-        if scene.arm is not None:
-            scene.arm.set_warm_start(state.arm_seed)
+        for arm, seed in zip(scene.arms, state.arm_seeds):
+            arm.set_warm_start(seed)
         mujoco.mj_forward(scene.model, scene.data)
 
     def oracle_branch(self, state: SimState, moves: tuple[Move, ...]) -> tuple[np.ndarray | None, str | None]:
@@ -329,11 +329,6 @@ class FoldingEnv(dm_env.Environment):
         if self.reference_states is None:
             return 0.0
         return -mean_particle_error(self.cloth_positions(), self.reference_states[self._step - 1])
-
-
-def _validated(action: Action) -> Action:
-    hands = hands_of(action)
-    return hands[0] if len(hands) == 1 else TwoHanded(*hands)
 
 
 def oracle_rollout(spec: TaskSpec, custom_instructions: tuple[instruction_sets.Instruction, ...] | None = None,

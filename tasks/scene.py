@@ -150,7 +150,6 @@ class Scene:
             hand.mocap_id = int(m.body_mocapid[hand.body_id])
         self.grasp_eq_ids = np.concatenate([hand.eq_ids for hand in self.hands])
         self.grasp_eq_id = int(self.hands[0].eq_ids[0])     # hand 0's first slot: the vertex it picked
-        self.arm = self.arms[0] if self.arms else None
         self.table_depth = config.camera_height_m
         self._renderers: dict[tuple[int, int], object] = {}
         for arm in self.arms:

@@ -109,10 +109,11 @@ def test_wrong_folds_fail(probe, options, references):
 # ---------------------------------------------------------------------------------------------------
 # The branch the rule stands on
 # ---------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("mode", ["picker", "arm"])
-def test_oracle_branch_is_the_move_itself_and_leaves_no_trace(mode):
+@pytest.mark.parametrize("family, mode", [("corner", "picker"), ("corner", "arm"), ("half", "arm")])
+def test_oracle_branch_is_the_move_itself_and_leaves_no_trace(family, mode):
+    # half: a two-handed first step, so both arms' IK warm starts must be saved and restored
     def run(branch: bool) -> tuple[list[np.ndarray], np.ndarray]:
-        env = FoldingEnv(TaskSpec("corner", 1, "seen", mode))
+        env = FoldingEnv(TaskSpec(family, 1, "seen", mode))
         env.reset()
         branched = []
         for _ in range(2):
