@@ -19,7 +19,7 @@ import json
 import subprocess
 import sys
 import time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from importlib import metadata
@@ -105,20 +105,21 @@ def code_version() -> str:
 
     files = [p for pkg in (tasks, policies) for p in sorted(Path(pkg.__path__[0]).rglob("*.py"))]
     files += [Path(benchmark.__path__[0]) / name for name in ("episode.py", "store.py")]
+    return f"{_version('langfold')}+src.{_source_digest(files)}"
+
+
+def _source_digest(files: list[Path]) -> str:
     digest = hashlib.sha256()
     for path in files:
         digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
-    return f"{_version('langfold')}+src.{digest.hexdigest()[:12]}"
+    return digest.hexdigest()[:12]
 
 
 def simulator_version() -> str:
     """A hash of tasks/ (scenes, physics, oracle): what the oracle's rollouts depend on."""
     import tasks
 
-    digest = hashlib.sha256()
-    for path in sorted(Path(tasks.__path__[0]).rglob("*.py")):
-        digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
-    return f"{_version('langfold')}+tasks.{digest.hexdigest()[:12]}"
+    return f"{_version('langfold')}+tasks.{_source_digest(sorted(Path(tasks.__path__[0]).rglob('*.py')))}"
 
 
 def _version(package: str) -> str | None:
@@ -527,9 +528,9 @@ def custom_line_usage(custom: tuple[Instruction, ...], records: list[dict], inst
         lines.append(f"  line {number} ({line.family}/{line.subtask}): {count} episode{'s' * (count != 1)}"
                      f"{'  <- not evaluated' if count == 0 else ''}")
     if unused:
-        needed = max(len(custom_subtasks(f, custom)) * max(sum(1 for i in custom if i.family == f and i.subtask == s)
-                                                           for s in custom_subtasks(f, custom))
-                     for f in {i.family for i in custom})
+        # plan_episode cycles through a family's covered sub-tasks, then through each one's lines.
+        lines_per_subtask = Counter((i.family, i.subtask) for i in custom)
+        needed = max(len(custom_subtasks(family, custom)) * count for (family, _), count in lines_per_subtask.items())
         lines.append(f"warning: {unused} line(s) produced no episode; --instances {needed} evaluates every line "
                      f"(now {instances})")
     return lines
