@@ -26,7 +26,7 @@ from tasks.primitive import (Action, InvalidActionError, PickPlace, PrimitiveCon
 from tasks.scene import MAX_ACTION_HEIGHT_M, MODES, WORKSPACE_HALF_M, Scene, SceneConfig
 
 STREAMS = {"eval": 0, "train": 1}
-SETTLE_AT_RESET_STEPS = 60     # let the cloth come to rest on the table before the first observation
+SETTLE_AT_RESET_S = 0.3       # let the cloth come to rest on the table before the first observation
 TRAIN_SHIFT_M = 0.02
 PLACE_MARGIN_M = 0.015       # the oracle stops this short of a target it would put a keypoint exactly on
 
@@ -184,7 +184,7 @@ class FoldingEnv(dm_env.Environment):
         self.scene = Scene(self.cloth.vertices, self.cloth.triangles, self.spec.mode, self.scene_config)
         self.history, self.failure, self._step = [], None, 0
         warnings_before = [w.number for w in self.scene.data.warning]
-        for _ in range(SETTLE_AT_RESET_STEPS):
+        for _ in range(int(round(SETTLE_AT_RESET_S / self.scene.model.opt.timestep))):
             mujoco.mj_step(self.scene.model, self.scene.data)
         mujoco.mj_forward(self.scene.model, self.scene.data)   # see tasks.primitive.execute
         try:

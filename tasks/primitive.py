@@ -62,10 +62,10 @@ class PrimitiveConfig:
     place_clearance_m: float = 0.012    # lower the grasped vertex onto, not into, the layer beneath (2 radii)
     min_lift_m: float = 0.03            # the apex of a very short carry (the default apex is the fold radius)
     stack_radius_m: float = 0.02        # the cloth within this distance (top-down) of the place point is "beneath"
-    hold_steps: int = 10                # let the cloth follow before opening
+    hold_s: float = 0.05                # let the cloth follow before opening
     settle_speed_m_s: float = 0.03      # at rest once 95 % of the vertices are slower than this ...
-    settle_quiet_steps: int = 5         # ... for this many consecutive steps
-    max_settle_steps: int = 400
+    settle_quiet_s: float = 0.025       # ... for this long without a break
+    max_settle_s: float = 2.0
 
 
 @dataclass
@@ -211,7 +211,8 @@ def execute(scene: Scene, action: Action, rest_lengths: np.ndarray, edges: np.nd
         strain = edge_strain(data.xpos[scene.vertex_body_ids], edges, rest_lengths)
         max_strain = max(max_strain, float(strain.max()))
         check_stable(data, warnings_before)
-    for _ in range(config.hold_steps):
+    dt = model.opt.timestep
+    for _ in range(_steps(config.hold_s, dt)):
         for c in carries:
             _move_gripper(scene, c.hand, c.end, np.zeros(3))
         mujoco.mj_step(model, data)
@@ -221,7 +222,8 @@ def execute(scene: Scene, action: Action, rest_lengths: np.ndarray, edges: np.nd
 
     settle_steps, quiet = 0, 0
     dof = model.body_dofadr[scene.vertex_body_ids][:, None] + np.arange(3)
-    while settle_steps < config.max_settle_steps and quiet < config.settle_quiet_steps:
+    max_settle, quiet_needed = _steps(config.max_settle_s, dt), _steps(config.settle_quiet_s, dt)
+    while settle_steps < max_settle and quiet < quiet_needed:
         for c in carries:
             if c.hand.arm is not None:
                 c.hand.arm.control(data, c.end, np.zeros(3))
@@ -242,6 +244,11 @@ def execute(scene: Scene, action: Action, rest_lengths: np.ndarray, edges: np.nd
     mujoco.mj_forward(model, data)
     return PrimitiveReport(carries[0].vertex, sim_steps + settle_steps, settle_steps, time.perf_counter() - started,
                            max_strain, tuple(c.vertex for c in carries))
+
+
+def _steps(duration_s: float, timestep_s: float) -> int:
+    """Whole physics steps covering a duration (at least one), so durations mean the same at any timestep."""
+    return max(1, int(round(duration_s / timestep_s)))
 
 
 def _arc_length(start: np.ndarray, end: np.ndarray, lift_m: float) -> float:

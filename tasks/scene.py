@@ -6,6 +6,8 @@ self-collision, a plane (not a box) for the table.
 """
 from __future__ import annotations
 
+import copy
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,9 +40,10 @@ class SceneConfig:
     image_size: int = 224
     camera_height_m: float = 0.80
     camera_fovy_deg: float = 48.0
-    timestep_s: float = 0.005
-    solver_iterations: int = 50
+    timestep_s: float = 0.00625
+    solver_iterations: int = 30
     solver_tolerance: float = 1e-5   # MuJoCo's 1e-8 costs 20 % more time with the same folds
+    island_discovery: bool = False    # the cloth is one island: finding it each step buys nothing
     table_friction: float = 1.0      # MuJoCo takes the larger of two geoms' coefficients: cloth on table
     material: ClothMaterial = field(default_factory=ClothMaterial)
 
@@ -63,6 +66,69 @@ class Hand:
     mocap_id: int = -1
 
 
+@dataclass
+class _Frame:
+    """Everything of a scene but the cloth: the MJCF root (table, cameras, light, hands), prototypes of
+    its arms (with their IK models) and the names of the bodies the grasps pull on."""
+    root: object
+    arms: list
+    gripper_names: list[str]
+    cloth_index: int      # the cloth's place among the worldbody's children (body order is dof order)
+
+
+@functools.lru_cache(maxsize=4)
+def _frame(mode: str, config: SceneConfig) -> _Frame:
+    """The instance-independent part of a scene, built once per process: parsing dm_control's Kinova
+    MJCF took 0.15-0.3 s of every reset in arm mode, ten times as long as compiling the scene."""
+    from dm_control import mjcf
+
+    camera_info = config.camera()
+    root = mjcf.RootElement(model="langfold")
+    root.compiler.angle = "radian"
+    root.option.set_attributes(timestep=config.timestep_s, integrator="discrete", solver="CG",
+                               iterations=config.solver_iterations, tolerance=config.solver_tolerance)
+    if not config.island_discovery:
+        root.option.flag.island = "disable"
+    size = max(640, config.image_size)
+    getattr(root.visual, "global").set_attributes(offwidth=size, offheight=size)
+    root.visual.quality.shadowsize = 0
+    root.asset.add("texture", name="grid", type="2d", builtin="checker", width=64, height=64,
+                   rgb1=[0.55, 0.5, 0.45], rgb2=[0.5, 0.45, 0.4])
+    root.asset.add("material", name="table", texture="grid", texrepeat=[8, 8])
+    root.worldbody.add("light", pos=[0.3, -0.3, 1.5], dir=[-0.2, 0.2, -1], castshadow=False)
+    root.worldbody.add("geom", name="table", type="plane", size=[0.6, 0.6, 0.01], material="table",
+                       friction=[config.table_friction, 0.005, 0.0001])
+    root.worldbody.add("camera", name="top", pos=list(camera_info.position),
+                       xyaxes=[1, 0, 0, 0, 1, 0], fovy=config.camera_fovy_deg)
+    # Diagonally opposite the arm, so the robot does not hide the cloth in pictures for people.
+    root.worldbody.add("camera", name="side", pos=[0.55, 0.75, 0.8],
+                       xyaxes=[-0.806, 0.591, 0.0, -0.386, -0.526, 0.758], fovy=50)
+    cloth_index = len(root.worldbody.all_children())
+
+    # Two hands, as the paper's two pickers: a sub-task the paper folds with both (a towel's edge, a
+    # garment's hem or leg) is one two-handed move; every other move uses hand 0 alone.
+    arms, gripper_names = [], []
+    for hand, (y, yaw) in enumerate(((-0.45, np.pi / 2), (0.45, -np.pi / 2))):
+        if mode == "picker":
+            name = "picker" if hand == 0 else f"picker_{hand}"
+            picker = root.worldbody.add("body", name=name, mocap=True, pos=[0.1 * hand, 0, 0.4])
+            picker.add("geom", type="sphere", size=[0.012], contype=0, conaffinity=0,
+                       group=ROBOT_GEOM_GROUP, rgba=[0.9, 0.3, 0.2, 1])
+            gripper_names.append(name)
+        else:
+            from tasks.arm import KinovaArm
+            # Hand 0 beside the table's near edge, hand 1 facing it from the far edge.
+            arm = KinovaArm(base_pos=(0.0, y, 0.0), base_yaw=yaw, name="jaco_arm" if hand == 0 else f"jaco_arm_{hand}")
+            arm.attach(root)
+            arms.append(arm)
+            gripper_names.append(arm.GRIP_BODY)
+    if mode == "arm":
+        for geom in root.find_all("geom"):
+            if geom.name != "table" and geom.parent is not root.worldbody:
+                geom.group = ROBOT_GEOM_GROUP
+    return _Frame(root, arms, gripper_names, cloth_index)
+
+
 class Scene:
     """A compiled scene with handles to what the primitive and the observations need."""
 
@@ -70,73 +136,39 @@ class Scene:
         if mode not in MODES:
             raise ValueError(f"unknown mode {mode!r}; accepted: {', '.join(MODES)}")
         import mujoco
-        from dm_control import mjcf
 
         self.mode = mode
         self.config = config
         self.camera_info = config.camera()
-        root = mjcf.RootElement(model="langfold")
-        root.compiler.angle = "radian"
-        root.option.set_attributes(timestep=config.timestep_s, integrator="discrete", solver="CG",
-                                   iterations=config.solver_iterations, tolerance=config.solver_tolerance)
-        size = max(640, config.image_size)
-        getattr(root.visual, "global").set_attributes(offwidth=size, offheight=size)
-        root.visual.quality.shadowsize = 0
-        root.asset.add("texture", name="grid", type="2d", builtin="checker", width=64, height=64,
-                       rgb1=[0.55, 0.5, 0.45], rgb2=[0.5, 0.45, 0.4])
-        root.asset.add("material", name="table", texture="grid", texrepeat=[8, 8])
-        root.worldbody.add("light", pos=[0.3, -0.3, 1.5], dir=[-0.2, 0.2, -1], castshadow=False)
-        root.worldbody.add("geom", name="table", type="plane", size=[0.6, 0.6, 0.01], material="table",
-                           friction=[config.table_friction, 0.005, 0.0001])
-        root.worldbody.add("camera", name="top", pos=list(self.camera_info.position),
-                           xyaxes=[1, 0, 0, 0, 1, 0], fovy=config.camera_fovy_deg)
-        # Diagonally opposite the arm, so the robot does not hide the cloth in pictures for people.
-        root.worldbody.add("camera", name="side", pos=[0.55, 0.75, 0.8],
-                           xyaxes=[-0.806, 0.591, 0.0, -0.386, -0.526, 0.758], fovy=50)
+        frame = _frame(mode, config)
+        root = frame.root
 
         material = config.material
         mass = material.areal_density_kg_m2 * float(triangle_areas(vertices, triangles).sum())
         points = np.asarray(vertices, dtype=np.float64).copy()
         points[:, 2] += material.radius_m  # rest on the table, not in it
-        cloth = root.worldbody.add("flexcomp", name="cloth", type="direct", dim=2,
-                                   point=points.ravel().tolist(), element=np.asarray(triangles).ravel().tolist(),
-                                   radius=material.radius_m, mass=mass, rgba=[0.2, 0.45, 0.8, 1.0])
-        cloth.elasticity.set_attributes(young=material.young_pa, poisson=material.poisson,
-                                        thickness=material.thickness_m, elastic2d=material.elastic2d, damping=material.damping)
-        cloth.contact.set_attributes(condim=3, friction=[material.friction], selfcollide="auto" if material.self_collision else "none")
-
-        # Two hands, as the paper's two pickers: a sub-task the paper folds with both (a towel's edge, a
-        # garment's hem or leg) is one two-handed move; every other move uses hand 0 alone.
-        self.arms = []
-        gripper_names = []
-        for hand, (y, yaw) in enumerate(((-0.45, np.pi / 2), (0.45, -np.pi / 2))):
-            if mode == "picker":
-                name = "picker" if hand == 0 else f"picker_{hand}"
-                picker = root.worldbody.add("body", name=name, mocap=True, pos=[0.1 * hand, 0, 0.4])
-                picker.add("geom", type="sphere", size=[0.012], contype=0, conaffinity=0,
-                           group=ROBOT_GEOM_GROUP, rgba=[0.9, 0.3, 0.2, 1])
-                gripper_names.append(name)
-            else:
-                from tasks.arm import KinovaArm
-                # Hand 0 beside the table's near edge, hand 1 facing it from the far edge.
-                arm = KinovaArm(base_pos=(0.0, y, 0.0), base_yaw=yaw, name="jaco_arm" if hand == 0 else f"jaco_arm_{hand}")
-                arm.attach(root)
-                self.arms.append(arm)
-                gripper_names.append(arm.GRIP_BODY)
-        if mode == "arm":
-            for geom in root.find_all("geom"):
-                if geom.name != "table" and geom.parent is not root.worldbody:
-                    geom.group = ROBOT_GEOM_GROUP
+        cloth = root.worldbody.insert("flexcomp", frame.cloth_index, name="cloth", type="direct", dim=2,
+                                      point=points.ravel().tolist(), element=np.asarray(triangles).ravel().tolist(),
+                                      radius=material.radius_m, mass=mass, rgba=[0.2, 0.45, 0.8, 1.0])
+        cloth.elasticity.set_attributes(young=material.young_pa, poisson=material.poisson, thickness=material.thickness_m,
+                                        elastic2d=material.elastic2d, damping=material.damping)
+        cloth.contact.set_attributes(condim=3, friction=[material.friction],
+                                     selfcollide="auto" if material.self_collision else "none")
         # The fingers: one stiff connect per pinched vertex (time constant = 2 steps: the default one lets
         # a grasped vertex lag ~1 cm). Slot 0 of a hand holds the vertex nearest its pick point.
-        for hand, gripper_name in enumerate(gripper_names):
-            for slot in range(GRASP_SLOTS):
-                root.equality.add("connect", name=f"grasp_{hand}_{slot}", body1=gripper_name, body2="cloth_0",
-                                  anchor=[0, 0, 0], active=False, solref=[2 * config.timestep_s, 1.0])
-
-        self.mjcf_root = root
-        self.model = mujoco.MjModel.from_xml_string(root.to_xml_string(), assets=root.get_assets())
+        grasps = [root.equality.add("connect", name=f"grasp_{hand}_{slot}", body1=gripper_name, body2="cloth_0",
+                                    anchor=[0, 0, 0], active=False, solref=[2 * config.timestep_s, 1.0])
+                  for hand, gripper_name in enumerate(frame.gripper_names) for slot in range(GRASP_SLOTS)]
+        try:
+            xml, assets = root.to_xml_string(), root.get_assets()
+        finally:   # the frame serves every scene of this process: take this scene's cloth out again
+            for element in (cloth, *grasps):
+                element.remove()
+        self.model = mujoco.MjModel.from_xml_string(xml, assets=assets)
         self.data = mujoco.MjData(self.model)
+        # Each scene's arms carry their own IK warm start: copies of the frame's prototypes.
+        self.arms = [copy.deepcopy(arm) for arm in frame.arms]
+        gripper_names = frame.gripper_names
         m = self.model
         self.flex_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_FLEX, "cloth")
         start, count = m.flex_vertadr[self.flex_id], m.flex_vertnum[self.flex_id]
