@@ -14,11 +14,8 @@ import shlex
 import sys
 from collections.abc import Sequence
 
-# Duplicated from tasks.families / tasks.scene on purpose: importing those would load numpy and the
-# simulator packages just to print --help. tests/test_harness.py checks that they agree.
-FAMILIES = ("corner", "triangle", "half", "tshirt", "trousers")
-SPLITS = ("seen", "unseen-instructions", "unseen-tasks")
-MODES = ("arm", "picker")
+# tasks.names imports nothing, so --help stays fast (tests/test_harness.py checks that no simulator loads).
+from tasks.names import FAMILY_IDS, MODES, SPLITS
 
 
 class UsageError(ValueError):
@@ -49,7 +46,7 @@ def _parser() -> argparse.ArgumentParser:
 
     show = commands.add_parser("show", help="render the oracle folding one instance into a GIF "
                                             "(--finals: every family's final fold in one PNG)")
-    show.add_argument("--family", help=f"one of {', '.join(FAMILIES)} (required unless --finals)")
+    show.add_argument("--family", help=f"one of {', '.join(FAMILY_IDS)} (required unless --finals)")
     show.add_argument("--instance", type=int, default=0)
     show.add_argument("--finals", action="store_true", help="one picture of every family's final fold")
     show.add_argument("--split", default="seen", help=f"one of {', '.join(SPLITS)} (default seen)")
@@ -104,7 +101,7 @@ def _parser() -> argparse.ArgumentParser:
                           help="rebuild the tables from the finished probe runs without simulating")
 
     speed = commands.add_parser("speed", help="simulator speed per family and mode")
-    speed.add_argument("--families", type=_csv, default=FAMILIES, help="comma-separated (default: all five)")
+    speed.add_argument("--families", type=_csv, default=FAMILY_IDS, help="comma-separated (default: all five)")
     speed.add_argument("--modes", type=_csv, default=MODES, help="comma-separated (default: arm,picker)")
     speed.add_argument("--instances", type=int, default=2)
     speed.add_argument("--repeats", type=int, default=1)
@@ -147,7 +144,7 @@ def _show(args: argparse.Namespace) -> int:
         return 0
     if args.family is None:
         raise UsageError("--family is required (or --finals)")
-    _check([args.family], FAMILIES, "family")
+    _check([args.family], FAMILY_IDS, "family")
     _check([args.split], SPLITS, "split")
     _check([args.mode], MODES, "mode")
     if args.instance < 0:
@@ -224,7 +221,7 @@ def _validate(args: argparse.Namespace, command: str) -> int:
     from benchmark.validate import ValidateOptions, validate
 
     if args.families is not None:
-        _check(args.families, FAMILIES, "family")
+        _check(args.families, FAMILY_IDS, "family")
     if args.splits is not None:
         _check(args.splits, SPLITS, "split")
     _check([args.mode], MODES, "mode")
@@ -244,7 +241,7 @@ def _validate(args: argparse.Namespace, command: str) -> int:
 
 
 def _speed(args: argparse.Namespace) -> int:
-    _check(args.families, FAMILIES, "family")
+    _check(args.families, FAMILY_IDS, "family")
     _check(args.modes, MODES, "mode")
     for name in ("instances", "repeats"):
         if getattr(args, name) < 1:

@@ -27,14 +27,13 @@ import numpy as np
 from benchmark.store import Reference
 from policies.base import Policy, PolicyOutput
 from tasks.env import FoldingEnv, PlannedStep, TaskSpec, oracle_rollout, plan_episode
-from tasks.families import FAMILY_IDS, SPLITS
 from tasks.instructions import Instruction
 from tasks.metrics import SUCCESS_ERROR_M, SUCCESS_IOU, mask_iou, mean_particle_error, move_score, top_down_mask
+from tasks.names import EPISODE_SPLITS, FAMILY_IDS
 from tasks.primitive import Action, InvalidActionError, PickPlace, TwoHanded, hands_of
 
 # Keeps policy seeds apart from the environment's own streams (whose spawn keys start with 0 or 1).
 POLICY_SEED_DOMAIN = 1000
-EPISODE_SPLITS = (*SPLITS, "custom")
 GIF_FRAME_MS = 700
 
 # failure_kind values; "policy" and "action" (and the runner's "worker") are the policy's fault.

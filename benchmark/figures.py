@@ -10,7 +10,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from benchmark.summary import CUSTOM_SPLIT, FAMILIES, SPLITS
+from tasks.names import CUSTOM_SPLIT, FAMILY_IDS, SPLITS
 from benchmark.tables import FAMILY_TITLES, SPLIT_TITLES, Run
 
 
@@ -26,17 +26,17 @@ def _new_figure(width: float, height: float) -> Any:
 
 def plot_success_by_family(runs: list[Run], path: Path) -> None:
     """One panel per standard split, and one for custom instructions when a run evaluated them."""
-    has_custom = any(run.row(family, CUSTOM_SPLIT) for run in runs for family in FAMILIES)
+    has_custom = any(run.row(family, CUSTOM_SPLIT) for run in runs for family in FAMILY_IDS)
     splits = SPLITS + ((CUSTOM_SPLIT,) if has_custom else ())
     figure = _new_figure(11.0, 3.0 * len(splits))
     axes = figure.subplots(len(splits), 1, sharex=True)
     width = 0.8 / max(len(runs), 1)
-    positions = list(range(len(FAMILIES)))
+    positions = list(range(len(FAMILY_IDS)))
     legend: dict[str, Any] = {}  # label -> first bar container; a run may be absent from some panels
     for axis, split in zip(axes, splits):
         for index, run in enumerate(runs):
             heights, lower, upper, xs = [], [], [], []
-            for position, family in zip(positions, FAMILIES):
+            for position, family in zip(positions, FAMILY_IDS):
                 row = run.row(family, split)
                 if row is None:
                     continue  # not evaluated: no bar rather than a fake zero
@@ -54,7 +54,7 @@ def plot_success_by_family(runs: list[Run], path: Path) -> None:
         axis.set_ylabel("success (%)")
         axis.set_ylim(0, 105)
         axis.grid(axis="y", alpha=0.3)
-    axes[-1].set_xticks(positions, [FAMILY_TITLES[f] for f in FAMILIES])
+    axes[-1].set_xticks(positions, [FAMILY_TITLES[f] for f in FAMILY_IDS])
     # One legend below the panels, so it never hides a 100% bar.
     figure.legend(list(legend.values()), list(legend), loc="lower center", ncol=min(len(runs), 4), fontsize="small")
     figure.suptitle("Success rate by family and split (error bars: Wilson 95% CI)")

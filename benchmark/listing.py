@@ -2,8 +2,8 @@
 from __future__ import annotations
 
 from tasks import instructions
-from tasks.families import FAMILIES, FAMILY_IDS, SPLITS
-from tasks.scene import MODES
+from tasks.families import FAMILIES
+from tasks.names import FAMILY_IDS, MODES, SPLITS
 
 
 def describe() -> dict:

@@ -29,12 +29,11 @@ from typing import Any, TextIO
 from benchmark.episode import POLICY_FAILURE_KINDS, failed_record, reference_key
 from benchmark.executors import EXECUTORS, RAY_MISSING, Executor, RunError, RunStopped, Task, WorkerDied, make_executor
 from benchmark.store import ConfigMismatchError, Reference, ReferenceCache, Store, config_hash
-from benchmark.summary import CUSTOM_SPLIT, make_summary, write_summary
+from benchmark.summary import make_summary, write_summary
 from tasks.env import TaskSpec, custom_subtasks, plan_episode
-from tasks.families import FAMILY_IDS, SPLITS
 from tasks.instructions import Instruction, InstructionFileError, load_instruction_file
 from tasks.scene import SceneConfig   # episodes run in the default scene; its depth image size goes in the summary
-from tasks.scene import MODES
+from tasks.names import CUSTOM_SPLIT, FAMILY_IDS, MODES, SPLITS
 
 WORKER_DIED_TWICE = "worker died twice"
 REFERENCE_CACHE_FILENAME = "references.sqlite"

@@ -60,7 +60,7 @@ def final_folds(out: str | Path, instance: int = 0, mode: str = "arm", families:
     from PIL import Image
 
     from tasks.env import FoldingEnv, TaskSpec
-    from tasks.families import FAMILY_IDS
+    from tasks.names import FAMILY_IDS
 
     columns = []
     for family in families or FAMILY_IDS:

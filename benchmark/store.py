@@ -153,17 +153,10 @@ class Store:
     def _transaction(self):
         return _Transaction(self._db)
 
-    # -- run -------------------------------------------------------------------------------------
-    def versions(self) -> dict[str, str]:
-        return json.loads(self._db.execute("SELECT versions_json FROM run WHERE id = 1").fetchone()[0])
-
     # -- episodes --------------------------------------------------------------------------------
     def finished_keys(self) -> set[EpisodeKey]:
         rows = self._db.execute("SELECT family, split, instance, seed FROM episodes")
         return {(f, s, int(i), int(seed)) for f, s, i, seed in rows}
-
-    def count_episodes(self) -> int:
-        return int(self._db.execute("SELECT COUNT(*) FROM episodes").fetchone()[0])
 
     def put_episode(self, record: Mapping[str, Any], particles: np.ndarray) -> None:
         """Commits one finished episode (record without particles, particles as a float64 blob)."""
@@ -173,14 +166,6 @@ class Store:
             # INSERT, not REPLACE: a key finished twice would be a scheduling bug, and must be loud.
             self._db.execute("INSERT INTO episodes VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                              (*key, canonical_json(dict(record)), blob, shape, _now()))
-
-    def get_episode(self, key: EpisodeKey) -> tuple[dict, np.ndarray] | None:
-        row = self._db.execute(
-            "SELECT record_json, particles, particles_shape FROM episodes "
-            "WHERE family = ? AND split = ? AND instance = ? AND seed = ?", tuple(key)).fetchone()
-        if row is None:
-            return None
-        return json.loads(row[0]), _from_blob(row[1], row[2])
 
     def records(self) -> Iterator[dict]:
         """Every stored episode record (no particles), in key order."""
@@ -204,9 +189,6 @@ class Store:
         if row is None:
             return None
         return Reference(list(_from_blob(row[0], row[1])), row[2])
-
-    def reference_keys(self) -> set[str]:
-        return {k for (k,) in self._db.execute('SELECT key FROM "references"')}
 
     # -- invocations -----------------------------------------------------------------------------
     def add_invocation(self, started_utc: str, wall_s: float, episodes: int, actions: int,

@@ -31,8 +31,8 @@ Top level (all keys required unless marked optional; extra keys are allowed and 
 
 Row::
 
-    family            str    one of FAMILIES: corner, triangle, half, tshirt, trousers
-    split             str    one of ROW_SPLITS: seen, unseen-instructions, unseen-tasks, custom
+    family            str    one of FAMILY_IDS: corner, triangle, half, tshirt, trousers
+    split             str    one of EPISODE_SPLITS: seen, unseen-instructions, unseen-tasks, custom
                              ("custom": a run with --instructions FILE, the user's own phrasings)
     episodes          int    >= 1, episodes counted in this cell (those whose plan gives the policy at least one move)
     successes         int    episodes that pass rules.success (the headline rule)
@@ -61,16 +61,11 @@ from typing import Any
 
 from benchmark.capacity import Capacity
 from benchmark.stats import wilson_interval
+from tasks.names import EPISODE_SPLITS, FAMILY_IDS
 
 SCHEMA_VERSION = 2
 SUMMARY_FILENAME = "summary.json"
 
-FAMILIES: tuple[str, ...] = ("corner", "triangle", "half", "tshirt", "trousers")
-#: The three standard splits (the paper's); Table I counts instructions for these.
-SPLITS: tuple[str, ...] = ("seen", "unseen-instructions", "unseen-tasks")
-CUSTOM_SPLIT = "custom"
-#: Every split a row may have, in the order rows and tables list them.
-ROW_SPLITS: tuple[str, ...] = SPLITS + (CUSTOM_SPLIT,)
 
 
 class SummaryError(ValueError):
@@ -105,7 +100,7 @@ def summary_rows(episodes: Iterable[Mapping[str, Any]], known_failure_reasons: I
     failure reason stays in the denominator as a non-success. ``known_failure_reasons`` are
     listed with a zero count when they did not occur, so that rows share the same keys.
 
-    Rows are ordered by :data:`FAMILIES`, then :data:`ROW_SPLITS`.
+    Rows are ordered by :data:`FAMILY_IDS`, then :data:`EPISODE_SPLITS`.
     """
     known = list(known_failure_reasons)
     cells: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
@@ -114,10 +109,10 @@ def summary_rows(episodes: Iterable[Mapping[str, Any]], known_failure_reasons: I
             if key not in record:
                 raise ValueError(f"episode record {index}: missing key '{key}'")
         family, split = record["family"], record["split"]
-        if family not in FAMILIES:
-            raise ValueError(f"episode record {index}: unknown family {family!r}; expected one of {FAMILIES}")
-        if split not in ROW_SPLITS:
-            raise ValueError(f"episode record {index}: unknown split {split!r}; expected one of {ROW_SPLITS}")
+        if family not in FAMILY_IDS:
+            raise ValueError(f"episode record {index}: unknown family {family!r}; expected one of {FAMILY_IDS}")
+        if split not in EPISODE_SPLITS:
+            raise ValueError(f"episode record {index}: unknown split {split!r}; expected one of {EPISODE_SPLITS}")
         for key in ("success", "paper_success", "iou_success"):
             if not _is_bool(record[key]):
                 raise ValueError(f"episode record {index}: '{key}' must be a bool, got {record[key]!r}")
@@ -130,8 +125,8 @@ def summary_rows(episodes: Iterable[Mapping[str, Any]], known_failure_reasons: I
         cells.setdefault((family, split), []).append(record)
 
     rows = []
-    for family in FAMILIES:
-        for split in ROW_SPLITS:
+    for family in FAMILY_IDS:
+        for split in EPISODE_SPLITS:
             records = cells.get((family, split))
             if not records:
                 continue
@@ -240,9 +235,9 @@ def _check_interval(c: _Checker, value: Any, rate: float, key: str) -> None:
 def _check_row(c: _Checker, row: Any, prefix: str) -> tuple[str, str]:
     c.check(isinstance(row, Mapping), prefix.rstrip("."), "an object", row)
     family = c.get(row, "family", prefix)
-    c.check(family in FAMILIES, prefix + "family", f"one of {FAMILIES}", family)
+    c.check(family in FAMILY_IDS, prefix + "family", f"one of {FAMILY_IDS}", family)
     split = c.get(row, "split", prefix)
-    c.check(split in ROW_SPLITS, prefix + "split", f"one of {ROW_SPLITS}", split)
+    c.check(split in EPISODE_SPLITS, prefix + "split", f"one of {EPISODE_SPLITS}", split)
     episodes = c.get(row, "episodes", prefix)
     c.check(is_int(episodes) and episodes >= 1, prefix + "episodes", "an integer >= 1", episodes)
     for count_key, rate_key, ci_key, _ in _COUNTS:

@@ -14,7 +14,8 @@ from typing import Union
 
 from benchmark.paper import PAPER_TABLE_I, PAPER_TABLE_III, POLICY_TO_PAPER_METHOD, paper_success
 from benchmark.render import Table
-from benchmark.summary import CUSTOM_SPLIT, FAMILIES, ROW_SPLITS, SPLITS, is_int
+from benchmark.summary import is_int
+from tasks.names import CUSTOM_SPLIT, EPISODE_SPLITS, FAMILY_IDS, SPLITS
 
 FAMILY_TITLES = {
     "corner": "corner",
@@ -88,7 +89,7 @@ def resolve_instruction_counts(
                 f"not available, `tasks.instructions.instruction_set` could not be imported ({error}); "
                 "only the paper's counts are shown"
             )
-        counts = {family: {split: len(instruction_set(family, split)) for split in SPLITS} for family in FAMILIES}
+        counts = {family: {split: len(instruction_set(family, split)) for split in SPLITS} for family in FAMILY_IDS}
         source = "`len(tasks.instructions.instruction_set(family, split))`"
     for family, by_split in counts.items():
         for split, n in by_split.items():
@@ -101,7 +102,7 @@ def table_one(counts: dict[str, dict[str, int]] | None, source: str) -> Table:
     header = ["Family"] + [SPLIT_TITLES[s] for s in SPLITS] + [f"paper: {SPLIT_TITLES[s]}" for s in SPLITS]
     rows = []
     totals: dict[str, int | None] = dict.fromkeys(SPLITS, 0)
-    for family in FAMILIES:
+    for family in FAMILY_IDS:
         ours = []
         for split in SPLITS:
             value = (counts or {}).get(family, {}).get(split)
@@ -110,19 +111,19 @@ def table_one(counts: dict[str, dict[str, int]] | None, source: str) -> Table:
         paper = [str(PAPER_TABLE_I[family][split]) for split in SPLITS]
         rows.append([FAMILY_TITLES[family]] + ours + paper)
     our_totals = [NO_VALUE if totals[s] is None else str(totals[s]) for s in SPLITS]
-    paper_totals = [str(sum(PAPER_TABLE_I[f][s] for f in FAMILIES)) for s in SPLITS]
+    paper_totals = [str(sum(PAPER_TABLE_I[f][s] for f in FAMILY_IDS)) for s in SPLITS]
     rows.append(["Total"] + our_totals + paper_totals)
     return Table(
         title="Table I: number of instructions per family and split",
         header=header,
         rows=rows,
         notes=[f"Our counts: {source}.", "Columns marked \"paper\" quote the paper's Table I."],
-        rule_before={len(FAMILIES)},
+        rule_before={len(FAMILY_IDS)},
     )
 
 
 def _runs_in_split(runs: list[Run], split: str) -> list[Run]:
-    return [run for run in runs if any(run.row(family, split) for family in FAMILIES)]
+    return [run for run in runs if any(run.row(family, split) for family in FAMILY_IDS)]
 
 
 def _policy_text(run: Run) -> str:
@@ -146,23 +147,23 @@ def table_two(runs: list[Run]) -> list[Table]:
     """Success (headline rule), the paper's rule, IoU success, and error/failure tables, by split like the paper."""
     ident = ["Split", "Run", "Policy", "Demos", "Mode"]
     header_main = list(ident)
-    for family in FAMILIES:
+    for family in FAMILY_IDS:
         header_main += [FAMILY_TITLES[family], f"{FAMILY_TITLES[family]}, paper %"]
-    header_plain = ident + [FAMILY_TITLES[f] for f in FAMILIES]
+    header_plain = ident + [FAMILY_TITLES[f] for f in FAMILY_IDS]
 
     main_rows: list[list[str]] = []
     paper_rows: list[list[str]] = []
     iou_rows: list[list[str]] = []
     error_rows: list[list[str]] = []
     breaks: set[int] = set()
-    for split in ROW_SPLITS:
+    for split in EPISODE_SPLITS:
         split_runs = _runs_in_split(runs, split)
         if split_runs and main_rows:
             breaks.add(len(main_rows))
         for run in split_runs:
             lead = [SPLIT_TITLES[split], run.run_id, _policy_text(run), demos_text(run.demos), run.summary["mode"]]
             main, paper_rule, iou, error = list(lead), list(lead), list(lead), list(lead)
-            for family in FAMILIES:
+            for family in FAMILY_IDS:
                 row = run.row(family, split)
                 paper = paper_success(run.policy, run.demos, split, family)
                 if row is None:

@@ -19,13 +19,14 @@ import numpy as np
 from tasks import instructions as instruction_sets
 from tasks.camera import CameraInfo, cloth_mask, visible_point_cloud
 from tasks.cloth import ClothMesh, make_cloth
-from tasks.families import FAMILY_IDS, SPLITS, Move, SubTask, check_split, get_family, policy_acts
+from tasks.families import Move, SubTask, check_split, get_family, policy_acts
 from tasks.metrics import mean_particle_error
 from tasks.primitive import (Action, InvalidActionError, PickPlace, PrimitiveConfig, PrimitiveReport, TwoHanded,
                              UnstableSimulationError, check_stable, execute)
-from tasks.scene import MAX_ACTION_HEIGHT_M, MODES, WORKSPACE_HALF_M, Scene, SceneConfig
+from tasks.names import CUSTOM_SPLIT, FAMILY_IDS, MODES, SPLITS, STREAMS as STREAM_NAMES
+from tasks.scene import MAX_ACTION_HEIGHT_M, WORKSPACE_HALF_M, Scene, SceneConfig
 
-STREAMS = {"eval": 0, "train": 1}
+STREAMS = {name: index for index, name in enumerate(STREAM_NAMES)}   # a stream's index keys its seeds
 SETTLE_AT_RESET_STEPS = 60     # let the cloth come to rest on the table before the first observation
 TRAIN_SHIFT_M = 0.02
 PLACE_MARGIN_M = 0.015       # the oracle stops this short of a target it would put a keypoint exactly on
@@ -43,7 +44,7 @@ class TaskSpec:
 
     def __post_init__(self) -> None:
         get_family(self.family)
-        if self.split != "custom":
+        if self.split != CUSTOM_SPLIT:
             check_split(self.split)
         if self.mode not in MODES:
             raise ValueError(f"unknown mode {self.mode!r}; accepted: {', '.join(MODES)}")
@@ -121,7 +122,7 @@ def custom_subtasks(family: str, custom: tuple[instruction_sets.Instruction, ...
 
 
 def plan_episode(spec: TaskSpec, custom: tuple[instruction_sets.Instruction, ...] | None = None) -> list[PlannedStep]:
-    """Who executes which move, with which instruction (REFERENCE section 2).
+    """Who executes which move, with which instruction (docs/reference.md §2).
 
     With a custom instruction file, instance i of a family is planned around the i-th of the sub-tasks
     the file covers (cyclically), in a sequence that contains it, and each sub-task with lines takes
@@ -135,8 +136,8 @@ def plan_episode(spec: TaskSpec, custom: tuple[instruction_sets.Instruction, ...
         subtasks = family.draw_sequence_containing(covered[int(spec.instance) % len(covered)], spec.rng(1))
         round_ = int(spec.instance) // len(covered)
     else:
-        subtasks = family.draw_sequence("seen" if spec.split == "custom" else spec.split, spec.rng(1))
-    rng = spec.rng(2, 0 if spec.split == "custom" else 1 + SPLITS.index(spec.split))
+        subtasks = family.draw_sequence("seen" if spec.split == CUSTOM_SPLIT else spec.split, spec.rng(1))
+    rng = spec.rng(2, 0 if spec.split == CUSTOM_SPLIT else 1 + SPLITS.index(spec.split))
     plan = []
     for subtask in subtasks:
         if custom is not None:

@@ -2,13 +2,13 @@
 
 A task instance is a *sequence of sub-tasks*; each sub-task has one instruction and one or more
 pick-and-place *moves*. The oracle executes a move by picking the `pick` keypoint and placing it at
-``pick + gamma * (target - pick)`` (REFERENCE section 1). The paper's two-picker moves (a towel's
+``pick + gamma * (target - pick)`` (docs/reference.md §1). The paper's two-picker moves (a towel's
 edge corners, a garment's hem corners, a trouser leg's waist and hem) are two-handed: both moves of a
 pair happen in one environment step, one per hand. Done one after the other by a single hand, the first
 move of a pair twisted the cloth, dragged the half it should leave by 16-23 mm and sprang back by
 11-41 mm after release, so that 3 mm of noise changed a trouser fold by 20-33 mm.
 
-Roles decide who acts in an episode (REFERENCE section 2): in the `seen` and `unseen-instructions`
+Roles decide who acts in an episode (docs/reference.md §2): in the `seen` and `unseen-instructions`
 splits the policy executes the ``seen`` sub-tasks, in `unseen-tasks` only the ``unseen`` ones; the
 oracle executes everything else, including the ``oracle`` sub-tasks of the garments.
 """
@@ -19,11 +19,10 @@ from typing import Callable
 
 import numpy as np
 
-SPLITS = ("seen", "unseen-instructions", "unseen-tasks")
-FAMILY_IDS = ("corner", "triangle", "half", "tshirt", "trousers")
-CORNERS = ("top_left", "top_right", "bottom_left", "bottom_right")
-OPPOSITE_CORNER = {"top_left": "bottom_right", "bottom_right": "top_left",
-                   "top_right": "bottom_left", "bottom_left": "top_right"}
+from tasks.names import CORNERS, FAMILY_IDS, OPPOSITE_CORNER, POLICY_ROLE, SPLITS, check_name
+
+#: The triangle family's unseen sub-tasks: the two orders of this corner pair (docs/reference.md §1).
+UNSEEN_TRIANGLE_PAIR = frozenset({"top_right", "bottom_right"})
 
 
 @dataclass(frozen=True)
@@ -72,15 +71,19 @@ class Family:
 
 
 def check_split(split: str) -> None:
-    if split not in SPLITS:
-        raise ValueError(f"unknown split {split!r}; accepted: {', '.join(SPLITS)}")
+    check_name(split, SPLITS, "split")
 
 
 def policy_acts(role: str, split: str) -> bool:
     """Whether the policy (rather than the oracle) executes a sub-task of this role in this split."""
-    if split == "unseen-tasks":
-        return role == "unseen"
-    return role == "seen"
+    # A "custom" episode planned without its instruction file is planned as the seen split.
+    return role == POLICY_ROLE.get(split, POLICY_ROLE["seen"])
+
+
+def subtask_roles(family: str) -> dict[str, str]:
+    """Sub-task id -> role ("seen" | "unseen" | "oracle"), in declaration order. The trousers' two
+    waist-to-hem variants share one id (and one instruction), so they appear once."""
+    return {s.id: s.role for s in get_family(family).subtasks.values()}
 
 
 def _corner_family() -> Family:
@@ -94,7 +97,6 @@ def _corner_family() -> Family:
 
 
 def _triangle_family() -> Family:
-    unseen = {("top_right", "bottom_right"), ("bottom_right", "top_right")}
     subtasks = {}
     for first in CORNERS:
         for second in CORNERS:
@@ -102,10 +104,10 @@ def _triangle_family() -> Family:
                 continue
             moves = (Move(first, OPPOSITE_CORNER[first], 1.0), Move(second, OPPOSITE_CORNER[second], 1.0))
             sid = f"{first}__{second}"
-            subtasks[sid] = SubTask(sid, "unseen" if (first, second) in unseen else "seen", moves)
+            subtasks[sid] = SubTask(sid, "unseen" if {first, second} == UNSEEN_TRIANGLE_PAIR else "seen", moves)
 
     def sequence(split: str, rng: np.random.Generator) -> tuple[str, ...]:
-        role = "unseen" if split == "unseen-tasks" else "seen"
+        role = POLICY_ROLE[split]
         choices = sorted(s.id for s in subtasks.values() if s.role == role)
         return (choices[int(rng.integers(len(choices)))],)
 
@@ -129,7 +131,7 @@ def _half_family() -> Family:
         subtasks[direction] = SubTask(direction, "unseen" if direction == "down" else "seen", moves, two_handed=True)
 
     def sequence(split: str, rng: np.random.Generator) -> tuple[str, ...]:
-        if split == "unseen-tasks":
+        if POLICY_ROLE[split] == "unseen":
             return ("down",)
         return (("left", "right", "up")[int(rng.integers(3))],)
 
@@ -164,7 +166,7 @@ def _trousers_family() -> Family:
     }
 
     def sequence(split: str, rng: np.random.Generator) -> tuple[str, ...]:
-        side = "right" if split == "unseen-tasks" else "left"
+        side = "right" if POLICY_ROLE[split] == "unseen" else "left"
         return (f"{side}_fold", f"waist_to_hem__{side}")
 
     def containing(subtask: str, rng: np.random.Generator) -> tuple[str, ...]:
@@ -199,6 +201,4 @@ FAMILIES: dict[str, Family] = {f.id: f for f in (
 
 
 def get_family(family: str) -> Family:
-    if family not in FAMILIES:
-        raise ValueError(f"unknown family {family!r}; accepted: {', '.join(FAMILY_IDS)}")
-    return FAMILIES[family]
+    return FAMILIES[check_name(family, FAMILY_IDS, "family")]

@@ -24,28 +24,13 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
-SPLITS = ("seen", "unseen-instructions", "unseen-tasks")
-FAMILIES = ("corner", "triangle", "half", "tshirt", "trousers")
+from tasks.families import subtask_roles
+from tasks.names import CUSTOM_SPLIT, FAMILY_IDS, OPPOSITE_CORNER, POLICY_ROLE, SPLITS
 
 # Paper Table I: instructions per family in (seen, unseen-instructions, unseen-tasks).
 TABLE_I_COUNTS: dict[str, tuple[int, int, int]] = {
     "corner": (192, 48, 64), "triangle": (192, 48, 64), "half": (192, 48, 64),
     "tshirt": (96, 24, 48), "trousers": (96, 24, 48),
-}
-
-CORNERS = ("top_left", "top_right", "bottom_left", "bottom_right")
-_OPPOSITE = {"top_left": "bottom_right", "bottom_right": "top_left",
-             "top_right": "bottom_left", "bottom_left": "top_right"}
-_UNSEEN_TRIANGLE_CORNERS = {"top_right", "bottom_right"}
-
-_ROLES: dict[str, dict[str, str]] = {
-    "corner": {"top_left": "seen", "top_right": "seen", "bottom_left": "seen", "bottom_right": "unseen"},
-    # The second corner is one of the two not on the first corner's diagonal: 4 x 2 ordered pairs.
-    "triangle": {f"{a}__{b}": "unseen" if {a, b} == _UNSEEN_TRIANGLE_CORNERS else "seen"
-                 for a in CORNERS for b in CORNERS if b not in (a, _OPPOSITE[a])},
-    "half": {"left": "seen", "right": "seen", "up": "seen", "down": "unseen"},
-    "tshirt": {"right_sleeve": "seen", "left_sleeve": "unseen", "hem_to_shoulders": "oracle"},
-    "trousers": {"left_fold": "seen", "right_fold": "unseen", "waist_to_hem": "oracle"},
 }
 
 # Oracle-only sub-tasks never reach a policy, but logs and videos still need a caption.
@@ -94,8 +79,8 @@ def _corner_slots(sub: str) -> dict[str, tuple[str, ...]]:
 def _triangle_slots(sub: str) -> dict[str, tuple[str, ...]]:
     first, second = sub.split("__")
     return {"verb": _VERBS, "cloth": _SQUARE_CLOTH,
-            "first": _corner_names(first, True), "first_target": _corner_names(_OPPOSITE[first], True),
-            "second": _corner_names(second, True), "second_target": _corner_names(_OPPOSITE[second], True),
+            "first": _corner_names(first, True), "first_target": _corner_names(OPPOSITE_CORNER[first], True),
+            "second": _corner_names(second, True), "second_target": _corner_names(OPPOSITE_CORNER[second], True),
             "first_from": _corner_places(first), "second_from": _corner_places(second),
             "opposite": ("the opposite corner", "the diagonally opposite corner")}
 
@@ -224,8 +209,8 @@ def _candidates(template: str, values: dict[str, tuple[str, ...]]) -> list[tuple
 
 
 def _subtasks_in(family: str, split: str) -> list[str]:
-    wanted = "seen" if split in ("seen", "unseen-instructions") else "unseen"
-    return [sub for sub, role in _ROLES[family].items() if role == wanted]
+    """The sub-tasks whose phrasings a split holds: those the policy executes there."""
+    return [sub for sub, role in subtask_roles(family).items() if role == POLICY_ROLE[split]]
 
 
 @lru_cache(maxsize=None)
@@ -256,30 +241,24 @@ def _phrasings(family: str, split: str) -> tuple[_Phrasing, ...]:
     return tuple(out)
 
 
-def subtask_roles(family: str) -> dict[str, str]:
-    """Sub-task id -> "seen" | "unseen" | "oracle", in declaration order."""
-    _check(family, FAMILIES, "family")
-    return dict(_ROLES[family])
-
-
 def instruction_set(family: str, split: str) -> tuple[Instruction, ...]:
-    _check(family, FAMILIES, "family")
+    _check(family, FAMILY_IDS, "family")
     _check(split, SPLITS, "split")
     return tuple(p.instruction for p in _phrasings(family, split))
 
 
 def instructions_for(family: str, subtask: str, split: str) -> tuple[Instruction, ...]:
     """The phrasings of one sub-task in one split; empty when that sub-task has none there."""
-    _check(family, FAMILIES, "family")
-    _check(subtask, list(_ROLES[family]), f"{family} sub-task")
+    _check(family, FAMILY_IDS, "family")
+    _check(subtask, list(subtask_roles(family)), f"{family} sub-task")
     return tuple(i for i in instruction_set(family, split) if i.subtask == subtask)
 
 
 def canonical_instruction(family: str, subtask: str) -> str:
     """One fixed display string per sub-task: its first phrasing (the plainest synonyms)."""
-    _check(family, FAMILIES, "family")
-    _check(subtask, list(_ROLES[family]), f"{family} sub-task")
-    role = _ROLES[family][subtask]
+    _check(family, FAMILY_IDS, "family")
+    _check(subtask, list(subtask_roles(family)), f"{family} sub-task")
+    role = subtask_roles(family)[subtask]
     if role == "oracle":
         return _ORACLE_TEXT[(family, subtask)]
     return instructions_for(family, subtask, "seen" if role == "seen" else "unseen-tasks")[0].text
@@ -308,10 +287,11 @@ def _parse_line(path: str | os.PathLike, lineno: int, line: str, split: str) -> 
     family, subtask, text = obj["family"], obj["subtask"], obj["text"]
     if not text.strip():
         raise fail("'text' is empty")
-    if family not in FAMILIES:
-        raise fail(f"unknown family {family!r}; accepted: {', '.join(FAMILIES)}")
-    policy_subtasks = [s for s, role in _ROLES[family].items() if role != "oracle"]
-    if _ROLES[family].get(subtask) == "oracle":
+    if family not in FAMILY_IDS:
+        raise fail(f"unknown family {family!r}; accepted: {', '.join(FAMILY_IDS)}")
+    roles = subtask_roles(family)
+    policy_subtasks = [s for s, role in roles.items() if role != "oracle"]
+    if roles.get(subtask) == "oracle":
         raise fail(f"sub-task {subtask!r} of {family!r} is executed by the oracle only; "
                    f"accepted: {', '.join(policy_subtasks)}")
     if subtask not in policy_subtasks:
@@ -319,7 +299,7 @@ def _parse_line(path: str | os.PathLike, lineno: int, line: str, split: str) -> 
     return Instruction(family, subtask, split, text)
 
 
-def load_instruction_file(path: str | os.PathLike, split: str = "custom") -> tuple[Instruction, ...]:
+def load_instruction_file(path: str | os.PathLike, split: str = CUSTOM_SPLIT) -> tuple[Instruction, ...]:
     """Read custom instructions from JSON Lines: one {"family", "subtask", "text"} object a line."""
     if not isinstance(split, str) or not split.strip():
         raise ValueError(f"split label must be a non-empty string, got {split!r}")

@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tasks.camera import CameraInfo
+from tasks.names import MODES  # re-exported: the names live in tasks/names.py
 
-MODES = ("arm", "picker")
 ROBOT_GEOM_GROUP = 3        # hidden in observations: the policy sees cloth and table only
 WORKSPACE_HALF_M = 0.36     # actions must stay within |x|, |y| <= this (the camera's view of the table)
 MAX_ACTION_HEIGHT_M = 0.30

@@ -11,7 +11,8 @@ its family, its split and its cloth kind:
 from __future__ import annotations
 
 from tasks.env import FoldingEnv, TaskSpec
-from tasks.families import FAMILIES, FAMILY_IDS, SPLITS
+from tasks.families import FAMILIES
+from tasks.names import FAMILY_IDS, SPLITS
 
 _TAGS: dict[str, frozenset[str]] = {
     f"{family}/{split}": frozenset({family, split, FAMILIES[family].cloth_kind})
@@ -30,10 +31,6 @@ def tagged(*tags: str) -> tuple[str, ...]:
     if unknown:
         raise ValueError(f"unknown tag(s) {unknown}; accepted: {', '.join(sorted(known))}")
     return tuple(name for name, task_tags in _TAGS.items() if set(tags) <= task_tags)
-
-
-def tags_of(name: str) -> frozenset[str]:
-    return _TAGS[_check(name)]
 
 
 def _check(name: str) -> str:

@@ -307,11 +307,12 @@ def test_cli_import_is_light() -> None:
     assert result.stdout.strip() == "[]"
 
 
-def test_cli_names_match_the_simulator() -> None:
-    from benchmark import cli
-    from tasks.families import FAMILY_IDS, SPLITS
-    from tasks.scene import MODES
-    assert (cli.FAMILIES, cli.SPLITS, cli.MODES) == (FAMILY_IDS, SPLITS, MODES)
+def test_every_family_is_defined_and_phrased() -> None:
+    """A family named in tasks/names.py has a definition (tasks/families.py) and instructions."""
+    from tasks.families import FAMILIES
+    from tasks.instructions import TABLE_I_COUNTS
+    from tasks.names import FAMILY_IDS
+    assert tuple(FAMILIES) == FAMILY_IDS == tuple(TABLE_I_COUNTS)
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -16,8 +16,9 @@ from pathlib import Path
 import pytest
 
 from tasks import instructions as ins
-from tasks.instructions import (FAMILIES, SPLITS, Instruction, InstructionFileError, canonical_instruction,
-                                instruction_set, instructions_for, load_instruction_file, subtask_roles)
+from tasks.instructions import (Instruction, InstructionFileError, canonical_instruction, instruction_set,
+                                instructions_for, load_instruction_file, subtask_roles)
+from tasks.names import CORNERS, FAMILY_IDS as FAMILIES, SPLITS
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -121,7 +122,7 @@ def test_unseen_instructions_are_new_sentences_after_removing_synonyms(family: s
 def mentions_ok(family: str, sub: str, text: str) -> bool:
     t = text.lower()
     if family == "corner":
-        others = [c for c in ins.CORNERS if c != sub]
+        others = [c for c in CORNERS if c != sub]
         return bool(re.search(corner_pattern(sub), t)) and not any(re.search(corner_pattern(c), t) for c in others)
     if family == "triangle":  # both corners named, the first-picked one first
         first, second = (re.search(corner_pattern(c), t) for c in sub.split("__"))
@@ -160,7 +161,8 @@ def test_generation_is_deterministic() -> None:
     assert {c: instruction_set(*c) for c in CELLS} == before
     # A fresh interpreter with another hash seed must give the same sentences in the same order.
     digest = hashlib.sha256("\n".join(i.text for c in CELLS for i in before[c]).encode()).hexdigest()
-    code = ("import hashlib, itertools; from tasks.instructions import *; print(hashlib.sha256('\\n'.join("
+    code = ("import hashlib, itertools; from tasks.instructions import instruction_set; "
+            "from tasks.names import FAMILY_IDS as FAMILIES, SPLITS; print(hashlib.sha256('\\n'.join("
             "i.text for c in itertools.product(FAMILIES, SPLITS) for i in instruction_set(*c)).encode()).hexdigest())")
     env = {**os.environ, "PYTHONHASHSEED": "12345"}
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, check=True)

@@ -15,8 +15,6 @@ from benchmark.capacity import Capacity
 from benchmark.paper import PAPER_TABLE_II
 from benchmark.report import build_reports
 from benchmark.summary import (
-    FAMILIES,
-    SPLITS,
     SummaryError,
     _CAPACITY_TYPES,
     load_summary,
@@ -25,6 +23,7 @@ from benchmark.summary import (
     write_summary,
 )
 from benchmark.stats import wilson_interval
+from tasks.names import FAMILY_IDS as FAMILIES, SPLITS
 
 REPORT_COMMAND = "bench report runs/ours-100 runs/oracle --out reports/"
 
