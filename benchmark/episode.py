@@ -4,9 +4,9 @@ Scoring (the rules are defined, with their thresholds, in tasks/metrics.py):
 
     success       = policy_acted and no failure and every policy move passes MOVE_RULE, each judged against
                     the oracle's move run on a branch from the very state the policy acted on
-    paper_success = policy_acted and no failure and final mean particle error vs the oracle's full rollout
-                    < SUCCESS_ERROR_M (the paper's rule)
-    iou_success   = policy_acted and no failure and final top-down mask IoU vs that rollout > SUCCESS_IOU
+    paper_success = policy_acted and no failure and PAPER_RULE passes the final mean particle error vs the
+                    oracle's full rollout (the paper's rule)
+    iou_success   = policy_acted and no failure and IOU_RULE passes the final top-down mask IoU vs that rollout
 
 Per-move errors against the reference after the same move are recorded for analysis, never scored.
 A policy that raises, returns a non-finite or unusable action, or an action the environment refuses
@@ -28,7 +28,7 @@ from benchmark.store import Reference
 from policies.base import Policy, PolicyOutput
 from tasks.env import FoldingEnv, PlannedStep, TaskSpec, oracle_rollout, plan_episode
 from tasks.instructions import Instruction
-from tasks.metrics import SUCCESS_ERROR_M, SUCCESS_IOU, mask_iou, mean_particle_error, move_score, top_down_mask
+from tasks.metrics import IOU_RULE, PAPER_RULE, mask_iou, mean_particle_error, move_score, top_down_mask
 from tasks.names import EPISODE_SPLITS, FAMILY_IDS
 from tasks.primitive import Action, InvalidActionError, PickPlace, TwoHanded, hands_of
 
@@ -163,8 +163,8 @@ class _Episode:
             "final_error_m": _finite_or_none(error), "final_iou": _finite_or_none(iou),
             "policy_acted": policy_acted, "policy_steps": self.policy_steps, "moves_done": len(self.actions),
             "success": bool(ok and self.move_scores and all(m["success"] for m in self.move_scores)),
-            "paper_success": bool(ok and error is not None and error < SUCCESS_ERROR_M),
-            "iou_success": bool(ok and iou is not None and iou > SUCCESS_IOU),
+            "paper_success": bool(ok and PAPER_RULE.passes(error)),
+            "iou_success": bool(ok and IOU_RULE.passes(iou)),
             "failure_kind": None if self.failure is None else self.failure[0],
             "failure_reason": None if self.failure is None else self.failure[1],
             "failure_category": None if self.failure is None else self.failure[2],

@@ -79,9 +79,10 @@ def _differences_section(runs: list[Run]) -> list[str]:
         "very state the policy acted on, over the vertices that move is meant to move, as the summaries record "
         "it (" + "; ".join(rule_notes(runs, "success")) + "); `bench validate` (validity.md) shows it passes "
         "the oracle with 1.5-3 mm of noise and fails doing nothing, skipping a move, the mirrored sub-task and "
-        "a fold 3 cm off. The paper's rule (final mean particle error against the oracle's own rollout < "
-        "0.0125 m) is Table II-b; its public code also compares after every step and credits steps executed "
-        "by the oracle, which inflates scores. Mask IoU > 0.9 (the paper's real-robot metric) is Table II-c.",
+        "a fold 3 cm off. The paper's rule (" + "; ".join(rule_notes(runs, "paper")) + ") is Table II-b; its "
+        "public code also compares after every step and credits steps executed by the oracle, which inflates "
+        "scores. The mask IoU rule, the paper's real-robot metric (" + "; ".join(rule_notes(runs, "iou")) +
+        "), is Table II-c.",
         "- Hands: two-handed steps where the paper moves two pickers at once; in arm mode two Kinova Jaco arms.",
     ]
     for key, label, paper, show in (

@@ -539,7 +539,8 @@ def format_results(prepared: Prepared, records: list[dict], summary: dict, compu
     rules = summary["rules"]
     lines = [f"run {prepared.run_dir}: {len(records)}/{len(prepared.jobs)} episodes, {computed} computed now",
              f"success: {rules['success']['name']} ({rules['success']['text']}); paper: {rules['paper']['text']}"]
-    header = (f"{'family':<10}{'split':<21}{'episodes':>8}{'success':>9}  {'95% CI':<15}{'paper':>8}{'IoU>0.9':>8}"
+    iou = f"IoU>{rules['iou']['iou']:g}"
+    header = (f"{'family':<10}{'split':<21}{'episodes':>8}{'success':>9}  {'95% CI':<15}{'paper':>8}{iou:>8}"
               f"{'error m':>9}{'failed':>7}")
     lines += [header, "-" * len(header)]
     for row in summary["rows"]:

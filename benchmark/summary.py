@@ -38,10 +38,10 @@ Row::
     successes         int    episodes that pass rules.success (the headline rule)
     success_rate      float  successes / episodes
     ci95              [lo, hi]  Wilson 95% interval of success_rate (fractions)
-    paper_successes   int    episodes that pass rules.paper (final mean particle error < 0.0125 m)
+    paper_successes   int    episodes that pass rules.paper (the final state's mean particle error)
     paper_success_rate float paper_successes / episodes
     paper_ci95        [lo, hi]  Wilson 95% interval of paper_success_rate
-    iou_successes     int    episodes that pass rules.iou (final cloth-mask IoU vs the oracle rollout > 0.9)
+    iou_successes     int    episodes that pass rules.iou (the final cloth-mask IoU vs the oracle rollout)
     iou_success_rate  float  iou_successes / episodes
     iou_ci95          [lo, hi]  Wilson 95% interval of iou_success_rate
     mean_error_m      float|null  mean final particle error over episodes that reported one
@@ -196,9 +196,9 @@ def make_summary(
 
 
 def default_rules() -> dict[str, dict]:
-    """The rules of tasks.metrics, in the form summaries record them."""
-    from tasks.metrics import IOU_RULE, MOVE_RULE, PAPER_RULE
-    return {"success": MOVE_RULE.describe(), "paper": dict(PAPER_RULE), "iou": dict(IOU_RULE)}
+    """The rules of tasks.metrics, in the form summaries record them (name, thresholds, text)."""
+    from tasks.metrics import RULES
+    return {key: rule.describe() for key, rule in RULES.items()}
 
 
 class _Checker:

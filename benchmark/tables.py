@@ -143,6 +143,12 @@ def rule_notes(runs: list[Run], key: str) -> list[str]:
     return [f"{text} ({', '.join(ids)})" for text, ids in texts.items()]
 
 
+def rule_threshold(runs: list[Run], key: str, field: str) -> float | None:
+    """A threshold of rule `key` as the summaries record it, when every run used the same value."""
+    values = {run.summary["rules"][key].get(field) for run in runs}
+    return values.pop() if len(values) == 1 else None
+
+
 def table_two(runs: list[Run]) -> list[Table]:
     """Success (headline rule), the paper's rule, IoU success, and error/failure tables, by split like the paper."""
     ident = ["Split", "Run", "Policy", "Demos", "Mode"]
@@ -184,6 +190,8 @@ def table_two(runs: list[Run]) -> list[Table]:
             error_rows.append(error)
 
     cells_note = "Cells: success rate (successes/episodes, Wilson 95% CI in %)."
+    iou_threshold = rule_threshold(runs, "iou", "iou")
+    iou_title = "mask IoU" + ("" if iou_threshold is None else f" > {iou_threshold:g}")
     privileged_note = (f"{PRIVILEGED_MARK} the policy read the true simulator state (the oracle, the probe policies): "
                        "a check of the benchmark, not a method.")
     main_notes = [
@@ -210,7 +218,7 @@ def table_two(runs: list[Run]) -> list[Table]:
                "oracle with millimetres of noise and passes policies that fold nothing or the wrong corner."],
               breaks, wide=True),
         Table(
-            "Table II-c: mask IoU > 0.9 against the oracle rollout (reported alongside)",
+            f"Table II-c: {iou_title} against the oracle rollout (reported alongside)",
             header_plain,
             iou_rows,
             [*(f"IoU rule {text}." for text in rule_notes(runs, "iou")),

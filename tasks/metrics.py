@@ -43,11 +43,16 @@ def mean_particle_error(achieved: np.ndarray, reference: np.ndarray) -> float:
 
 @dataclass(frozen=True)
 class MoveRule:
-    """Thresholds of the headline rule (see the module docstring); changing one renames the rule."""
+    """The headline rule (see the module docstring); changing a threshold means renaming the rule."""
     name: str = "counterfactual-move-v1"
     moved_min_m: float = 0.01       # displaced more than this by the oracle's move: meant to move
     moved_error_m: float = 0.0125   # mean distance of those vertices from the oracle's result
     rest_error_m: float = 0.0125    # mean distance of every other vertex from the oracle's result
+
+    def passes(self, moved_error_m: float, rest_error_m: float) -> bool:
+        """One policy move passes; an episode passes when the policy acted, nothing failed and every
+        policy move passed (benchmark.run.episode)."""
+        return moved_error_m < self.moved_error_m and rest_error_m < self.rest_error_m
 
     def describe(self) -> dict:
         return {**asdict(self), "text": (
@@ -56,11 +61,38 @@ class MoveRule:
             f"others below {1000 * self.rest_error_m:g} mm; every policy move must pass")}
 
 
+@dataclass(frozen=True)
+class FinalErrorRule:
+    """The paper's rule: the final cloth against the oracle's own full rollout, by mean particle error."""
+    name: str = "paper-final"
+    final_error_m: float = SUCCESS_ERROR_M
+
+    def passes(self, final_error_m: float | None) -> bool:
+        return final_error_m is not None and final_error_m < self.final_error_m
+
+    def describe(self) -> dict:
+        return {**asdict(self), "text": f"final mean particle error vs the oracle's full rollout below "
+                                        f"{1000 * self.final_error_m:g} mm"}
+
+
+@dataclass(frozen=True)
+class IouRule:
+    """The paper's real-robot metric: top-down silhouette IoU of the final cloth against that rollout."""
+    name: str = "iou-final"
+    iou: float = SUCCESS_IOU
+
+    def passes(self, iou: float | None) -> bool:
+        return iou is not None and iou > self.iou
+
+    def describe(self) -> dict:
+        return {**asdict(self), "text": f"final top-down mask IoU vs the oracle's full rollout above {self.iou:g}"}
+
+
 MOVE_RULE = MoveRule()
-PAPER_RULE = {"name": "paper-final", "final_error_m": SUCCESS_ERROR_M,
-              "text": f"final mean particle error vs the oracle's full rollout below {1000 * SUCCESS_ERROR_M:g} mm"}
-IOU_RULE = {"name": "iou-final", "iou": SUCCESS_IOU,
-            "text": f"final top-down mask IoU vs the oracle's full rollout above {SUCCESS_IOU:g}"}
+PAPER_RULE = FinalErrorRule()
+IOU_RULE = IouRule()
+#: The rules every summary.json records (its "rules" object), by the key rows count them under.
+RULES: dict[str, MoveRule | FinalErrorRule | IouRule] = {"success": MOVE_RULE, "paper": PAPER_RULE, "iou": IOU_RULE}
 
 
 @dataclass(frozen=True)
@@ -84,8 +116,7 @@ def move_score(before: np.ndarray, achieved: np.ndarray, oracle_after: np.ndarra
     rest_error = float(error[~meant].mean()) if (~meant).any() else 0.0
     # A move the oracle makes without displacing anything by more than moved_min_m (the half fold's middle
     # step, after its corners) asks only that the cloth end where the oracle's ends: the rest criterion.
-    ok = moved_error < rule.moved_error_m and rest_error < rule.rest_error_m
-    return MoveScore(int(meant.sum()), moved_error, rest_error, ok)
+    return MoveScore(int(meant.sum()), moved_error, rest_error, rule.passes(moved_error, rest_error))
 
 
 def top_down_mask(vertices: np.ndarray, triangles: np.ndarray,
@@ -134,7 +165,7 @@ def layer_penetration(before: np.ndarray, after: np.ndarray, spacing_m: float, m
     necessarily meet, are left out), the base what moved less than half of one (in 3-D). A flap
     vertex overlapping a base vertex in the top-down view (closer than half a spacing) must lie at least
     `min_separation_m` (a vertex radius) above it: self-collision keeps layers two radii apart, and
-    without it the flap sinks into or below the base (25-50 % below, REFERENCE section 6).
+    without it the flap sinks into or below the base (25-50 % below, docs/reference.md §6).
     """
     displacement = np.linalg.norm(after[:, :2] - before[:, :2], axis=1)
     flap = np.nonzero(displacement > 3 * spacing_m)[0]
