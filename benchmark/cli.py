@@ -156,7 +156,8 @@ def _show(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace, command: str) -> int:
-    from benchmark.runner import RunError, RunOptions, RunStopped, run
+    from benchmark.run.options import RunError, RunOptions, RunStopped
+    from benchmark.run.runner import run
 
     options = RunOptions(
         policy=args.policy, checkpoint=args.checkpoint, policy_options=tuple(args.policy_arg),
@@ -177,7 +178,8 @@ def _run(args: argparse.Namespace, command: str) -> int:
 
 
 def _capacity(args: argparse.Namespace) -> int:
-    from benchmark.runner import RunError, load_checked_policy, measure_policy_capacity
+    from benchmark.run.capacity import measure_policy_capacity
+    from benchmark.run.options import RunError, load_checked_policy
 
     if args.threads is not None and args.threads < 1:
         raise UsageError(f"--threads must be >= 1, got {args.threads}")
@@ -204,8 +206,8 @@ def _capacity(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace, command: str) -> int:
     from pathlib import Path
 
-    from benchmark.report import build_reports
-    from benchmark.summary import SummaryError
+    from benchmark.report.build import build_reports
+    from benchmark.report.summary import SummaryError
 
     try:
         written = build_reports([Path(d) for d in args.run_dirs], Path(args.out), command)
@@ -217,7 +219,7 @@ def _report(args: argparse.Namespace, command: str) -> int:
 
 
 def _validate(args: argparse.Namespace, command: str) -> int:
-    from benchmark.runner import RunError, RunStopped
+    from benchmark.run.options import RunError, RunStopped
     from benchmark.validate import ValidateOptions, validate
 
     if args.families is not None:

@@ -16,10 +16,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
-from benchmark.render import Table, render_latex, render_markdown
-from benchmark.runner import RunError, RunOptions, run
-from benchmark.summary import SummaryError, load_summary
-from benchmark.stats import wilson_interval
+from benchmark.report.render import Table, render_latex, render_markdown
+from benchmark.report.stats import wilson_interval
+from benchmark.report.summary import SummaryError, load_summary
+from benchmark.run.options import RunError, RunOptions
+from benchmark.run.runner import run
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,9 @@
 
 Three ways to name a policy:
 - a built-in name: `oracle`, `random`, the probes `noisy-oracle`, `noop`, `skip`, `mirror`, `offset`
-  (learned policies register here as they arrive);
+  (learned policies register here as they arrive, pointing at their light configuration module,
+  `policies.learned.<name>.configuration:<Class>`, which imports the heavy model only when loading a
+  checkpoint; docs/learned_policies.md);
 - a policy installed by another package under the entry-point group ``langfold.policies``;
 - an import path ``package.module:ClassName``.
 """
@@ -14,7 +16,7 @@ from collections.abc import Mapping
 from importlib import metadata
 from typing import Any
 
-from policies.base import Policy
+from policies.base import Policy, PolicyLoadError
 
 ENTRY_POINT_GROUP = "langfold.policies"
 BUILTIN: dict[str, str] = {
@@ -27,11 +29,6 @@ BUILTIN: dict[str, str] = {
     "mirror": "policies.probes:Mirror",
     "offset": "policies.probes:Offset",
 }
-LEARNED: frozenset[str] = frozenset()   # built-ins that need a checkpoint
-
-
-class PolicyLoadError(ValueError):
-    """An unknown policy name, an import path that does not resolve, or an unusable checkpoint."""
 
 
 def _entry_points() -> dict[str, metadata.EntryPoint]:
@@ -76,11 +73,9 @@ def load_policy(name: str, checkpoint: str | None = None, options: Mapping[str, 
         raise PolicyLoadError(f"{name!r} resolves to {cls!r}, which is not a langfold Policy subclass")
     kwargs = _constructor_options(cls, name, dict(options or {}))
     if checkpoint is not None:
-        if not hasattr(cls, "from_checkpoint"):
-            raise PolicyLoadError(f"policy {name!r} takes no checkpoint, but --checkpoint {checkpoint} was given")
         return cls.from_checkpoint(checkpoint, **kwargs)
-    if name in LEARNED:
-        raise PolicyLoadError(f"policy {name!r} needs --checkpoint PATH")
+    if cls.needs_checkpoint:
+        raise PolicyLoadError(f"policy {name!r} is a learned policy: it needs --checkpoint PATH")
     return cls(**kwargs)
 
 

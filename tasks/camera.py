@@ -6,13 +6,14 @@ image up = world +y, image right = world +x.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 
-@dataclass(frozen=True)
-class CameraInfo:
+class CameraInfo(NamedTuple):
+    """Intrinsics and pose of the top-down camera. A named tuple, so that an observation holding it is a
+    nested structure of arrays and numbers that dm_env specs describe (tasks.specs)."""
     width: int
     height_px: int
     fovy_deg: float

@@ -11,20 +11,22 @@ evaluated cloth was ever demonstrated): same spec, same cloth states, bit for bi
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import dm_env
 import numpy as np
 
 from tasks import instructions as instruction_sets
-from tasks.camera import CameraInfo, cloth_mask, visible_point_cloud
+from tasks.camera import cloth_mask, visible_point_cloud
 from tasks.cloth import ClothMesh, make_cloth
 from tasks.families import Move, SubTask, check_split, get_family, policy_acts
 from tasks.metrics import mean_particle_error
 from tasks.primitive import (Action, InvalidActionError, PickPlace, PrimitiveConfig, PrimitiveReport, TwoHanded,
                              UnstableSimulationError, check_stable, execute)
 from tasks.names import CUSTOM_SPLIT, FAMILY_IDS, MODES, SPLITS, STREAMS as STREAM_NAMES
-from tasks.scene import MAX_ACTION_HEIGHT_M, WORKSPACE_HALF_M, Scene, SceneConfig
+from tasks.scene import Scene, SceneConfig
+from tasks.specs import Observation, action_spec, observation_spec, to_action
 
 STREAMS = {name: index for index, name in enumerate(STREAM_NAMES)}   # a stream's index keys its seeds
 SETTLE_AT_RESET_STEPS = 60     # let the cloth come to rest on the table before the first observation
@@ -74,18 +76,6 @@ class PlannedStep:
     @property
     def last_of_subtask(self) -> bool:
         return self.move_index == len(self.subtask.steps) - 1
-
-
-@dataclass
-class Observation:
-    """What a policy sees. No labels: the family, sub-task and step index stay inside the environment
-    (a privileged policy reads them from the environment it is given), so a learned policy can only
-    know what to do from the instruction text and the images."""
-    depth: np.ndarray            # (H, W) float32, metres along the optical axis
-    mask: np.ndarray             # (H, W) bool, cloth pixels
-    points: np.ndarray           # (M, 3) visible cloth points in world metres, back-projected from depth
-    camera: CameraInfo
-    instruction: str
 
 
 @dataclass(frozen=True)
@@ -162,12 +152,13 @@ class FoldingEnv(dm_env.Environment):
     def __init__(self, spec: TaskSpec, scene_config: SceneConfig = SceneConfig(),
                  primitive_config: PrimitiveConfig = PrimitiveConfig(),
                  custom_instructions: tuple[instruction_sets.Instruction, ...] | None = None,
-                 reference_states: list[np.ndarray] | None = None):
+                 reference_states: list[np.ndarray] | None = None, plan: Sequence[PlannedStep] | None = None):
         self.spec = spec
         self.family = get_family(spec.family)
         self.scene_config = scene_config
         self.primitive_config = primitive_config
-        self.plan = plan_episode(spec, custom_instructions)
+        # `plan`: the episode's plan_episode(spec, custom_instructions), when the caller has made it already.
+        self.plan = plan_episode(spec, custom_instructions) if plan is None else list(plan)
         self.cloth, self.rotation_deg, self.shift_m = draw_cloth(spec)
         self._edges = self.cloth.edges()
         self._rest_lengths = self.cloth.rest_lengths()
@@ -195,13 +186,14 @@ class FoldingEnv(dm_env.Environment):
             return dm_env.TimeStep(dm_env.StepType.LAST, 0.0, 0.0, self.observation())
         return dm_env.restart(self.observation())
 
-    def step(self, action: Action) -> dm_env.TimeStep:
-        """Executes one move. Raises InvalidActionError (state unchanged) for an impossible action; an
-        unstable simulation ends the episode with `failure` set instead of raising."""
-        if self.scene is None:
-            raise RuntimeError("call reset() before step()")
-        if self._step >= len(self.plan) or self.failure is not None:
-            raise RuntimeError("the episode is over; call reset() to start again")
+    def step(self, action) -> dm_env.TimeStep:
+        """Executes one move: `action` is a PickPlace, a TwoHanded or arrays matching action_spec()
+        (tasks.specs). Raises InvalidActionError (state unchanged) for an impossible action; an unstable
+        simulation ends the episode with `failure` set instead of raising. As dm_env prescribes, a step
+        on a fresh environment, or after the last step, starts a new episode (the action is ignored)."""
+        if self.scene is None or self._step >= len(self.plan) or self.failure is not None:
+            return self.reset()
+        action = to_action(action)
         planned = self.plan[self._step]
         try:
             report = execute(self.scene, action, self._rest_lengths, self._edges, self.primitive_config,
@@ -217,16 +209,11 @@ class FoldingEnv(dm_env.Environment):
             return dm_env.termination(reward, self.observation())
         return dm_env.transition(reward, self.observation())
 
-    def observation_spec(self):
-        size = self.scene_config.image_size
-        return {"depth": dm_env.specs.Array((size, size), np.float32, "depth"),
-                "mask": dm_env.specs.Array((size, size), bool, "mask")}
+    def observation_spec(self) -> Observation:
+        return observation_spec(self.scene_config.image_size)
 
-    def action_spec(self):
-        # Rows: pick, place (x, y, z in metres); see PickPlace.validated for the exact rule.
-        low = np.array([[-WORKSPACE_HALF_M, -WORKSPACE_HALF_M, 0.0]] * 2)
-        high = np.array([[WORKSPACE_HALF_M, WORKSPACE_HALF_M, MAX_ACTION_HEIGHT_M]] * 2)
-        return dm_env.specs.BoundedArray((2, 3), np.float64, low, high, "pick_place")
+    def action_spec(self) -> dict:
+        return action_spec()
 
     def close(self) -> None:
         if self.scene is not None:

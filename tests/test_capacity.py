@@ -7,7 +7,7 @@ import pytest
 torch = pytest.importorskip("torch")
 nn = torch.nn
 
-from benchmark.capacity import (  # noqa: E402  (after importorskip on purpose)
+from benchmark.run.capacity import (  # noqa: E402  (after importorskip on purpose)
     Capacity,
     count_flops,
     count_parameters,

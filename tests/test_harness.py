@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 from benchmark.cli import main
-from benchmark.episode import policy_seed, without_wall_times
-from benchmark.store import STORE_FILENAME
+from benchmark.run.episode import policy_seed, without_wall_times
+from benchmark.run.store import STORE_FILENAME
 from policies.base import Policy, PolicyOutput
 from policies.random_policy import RandomPolicy
 from tasks.env import TaskSpec

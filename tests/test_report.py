@@ -11,10 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from benchmark.capacity import Capacity
-from benchmark.paper import PAPER_TABLE_II
-from benchmark.report import build_reports
-from benchmark.summary import (
+from benchmark.run.capacity import Capacity
+from benchmark.report.paper import PAPER_TABLE_II
+from benchmark.report.build import build_reports
+from benchmark.report.summary import (
     SummaryError,
     _CAPACITY_TYPES,
     load_summary,
@@ -22,7 +22,7 @@ from benchmark.summary import (
     summary_rows,
     write_summary,
 )
-from benchmark.stats import wilson_interval
+from benchmark.report.stats import wilson_interval
 from tasks.names import FAMILY_IDS as FAMILIES, SPLITS
 
 REPORT_COMMAND = "bench report runs/ours-100 runs/oracle --out reports/"
@@ -191,15 +191,12 @@ def test_build_reports_writes_all_files(tmp_path: Path) -> None:
     assert "all-MiniLM-L6-v2" in readme and "128x128" in readme
 
 
-def test_build_reports_without_capacity_or_instruction_module(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_build_reports_without_capacity(tmp_path: Path) -> None:
     run_dirs = _write_runs(tmp_path / "runs", with_capacity=False)
-    # A None entry in sys.modules makes `import tasks.instructions` raise ImportError.
-    monkeypatch.setitem(sys.modules, "tasks.instructions", None)
-    written = build_reports(run_dirs, tmp_path / "out", REPORT_COMMAND)
+    written = build_reports(run_dirs, tmp_path / "out", REPORT_COMMAND, instruction_counts={})
     assert "latency_vs_flops.png" not in {p.name for p in written}
     readme = (tmp_path / "out" / "README.md").read_text()
     assert "latency_vs_flops.png` skipped" in readme
-    assert "could not be imported" in readme
     assert "| corner | — | — | — | 192 | 48 | 64 |" in readme
 
 
@@ -247,7 +244,7 @@ def test_capacity_schema_matches_dataclass() -> None:
 
 
 def test_report_stats_capacity_import_without_torch() -> None:
-    code = ("import sys, benchmark.report, benchmark.stats, benchmark.capacity; "
+    code = ("import sys, benchmark.report.build, benchmark.report.stats, benchmark.run.capacity; "
             "bad = [m for m in ('torch', 'matplotlib') if m in sys.modules]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])

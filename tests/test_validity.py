@@ -12,7 +12,7 @@ import pytest
 
 import tasks  # noqa: F401  (chooses the headless GL backend before mujoco loads)
 from benchmark.cli import main
-from benchmark.episode import compute_reference, run_episode
+from benchmark.run.episode import compute_reference, run_episode
 from policies.base import Policy, PolicyOutput
 from policies.registry import PolicyLoadError, load_policy
 from tasks.env import FoldingEnv, Observation, TaskSpec
@@ -188,7 +188,7 @@ def test_an_impossible_oracle_action_is_not_the_policy_s_and_does_not_crash_the_
     # A random policy dragged the cloth so that the oracle's next pick lay at x = 0.37 m: comparing the
     # two actions raised and stopped the whole run. Now the comparison says "different", and the branch
     # records the oracle's failure.
-    from benchmark.episode import _same_action
+    from benchmark.run.episode import _same_action
     from tasks.primitive import PickPlace
     inside = PickPlace(np.array([0.1, 0.0, 0.0]), np.array([0.2, 0.0, 0.0]))
     outside = PickPlace(np.array([0.37, 0.0, 0.0]), np.array([0.2, 0.0, 0.0]))

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmark.store import Reference
+from benchmark.run.store import Reference
 from policies.base import Policy, PolicyOutput
 from tasks.env import FoldingEnv, PlannedStep, TaskSpec, oracle_rollout, plan_episode
 from tasks.instructions import Instruction
@@ -59,8 +59,10 @@ def reference_key(spec: TaskSpec, plan: Sequence[PlannedStep]) -> str:
     return f"{spec.family}/{spec.instance}/{spec.seed}/{spec.stream}/{spec.mode}/{subtasks}/{digest}"
 
 
-def compute_reference(spec: TaskSpec, custom_instructions: tuple[Instruction, ...] | None = None) -> Reference:
-    states, failure = oracle_rollout(spec, custom_instructions)
+def compute_reference(spec: TaskSpec, custom_instructions: tuple[Instruction, ...] | None = None,
+                      plan: Sequence[PlannedStep] | None = None) -> Reference:
+    """The oracle's own rollout of the episode's plan (planned here when not given)."""
+    states, failure = oracle_rollout(spec, custom_instructions, **({} if plan is None else {"plan": plan}))
     return Reference([np.asarray(s, dtype=np.float64) for s in states], failure)
 
 
@@ -176,35 +178,39 @@ class _Episode:
 
 
 def failed_record(spec: TaskSpec, reference: Reference, custom_instructions: tuple[Instruction, ...] | None,
-                  kind: str, reason: str, category: str) -> dict:
+                  kind: str, reason: str, category: str, plan: Sequence[PlannedStep] | None = None) -> dict:
     """The record of an episode that could not run at all (no cloth state survives: no particles)."""
-    episode = _Episode(spec, plan_episode(spec, custom_instructions), reference)
+    if plan is None:
+        plan = plan_episode(spec, custom_instructions)
+    episode = _Episode(spec, plan, reference)
     episode.fail(kind, reason, category)
     return episode.finish(None, None, 0.0)
 
 
 def run_episode(spec: TaskSpec, policy: Policy, reference: Reference | None = None,
                 custom_instructions: tuple[Instruction, ...] | None = None,
-                record_path: str | Path | None = None) -> dict:
+                record_path: str | Path | None = None, plan: Sequence[PlannedStep] | None = None) -> dict:
     """Runs one episode and returns its record (JSON-serialisable except `final_particles`).
 
     `reference` is the oracle's rollout from the same initial state (computed here when not given);
-    `record_path` writes an animated GIF of the side camera after reset and after every move.
+    `record_path` writes an animated GIF of the side camera after reset and after every move; `plan` is
+    the episode's plan (tasks.env.plan_episode), made here when not given.
     """
     started = time.perf_counter()
+    if plan is None:
+        plan = plan_episode(spec, custom_instructions)
     if reference is None:
-        reference = compute_reference(spec, custom_instructions)
+        reference = compute_reference(spec, custom_instructions, plan)
     if reference.failure is not None:
         # Nothing to score against: the episode is not run (it would only measure the simulator).
         return failed_record(spec, reference, custom_instructions, "reference",
-                             f"oracle reference: {reference.failure}", "oracle reference failed")
-    plan = plan_episode(spec, custom_instructions)
+                             f"oracle reference: {reference.failure}", "oracle reference failed", plan)
     episode = _Episode(spec, plan, reference)
     if len(reference.states) != len(plan):
         raise ValueError(f"reference has {len(reference.states)} states for a plan of {len(plan)} moves "
                          f"(key {episode.record['reference_key']}): it belongs to another episode")
 
-    env = FoldingEnv(spec, custom_instructions=custom_instructions, reference_states=reference.states)
+    env = FoldingEnv(spec, custom_instructions=custom_instructions, reference_states=reference.states, plan=plan)
     frames: list[np.ndarray] = []
     try:
         timestep = env.reset()

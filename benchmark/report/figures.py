@@ -10,8 +10,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+from benchmark.report.tables import FAMILY_TITLES, SPLIT_TITLES, Run
 from tasks.names import CUSTOM_SPLIT, FAMILY_IDS, SPLITS
-from benchmark.tables import FAMILY_TITLES, SPLIT_TITLES, Run
 
 
 def _new_figure(width: float, height: float) -> Any:

@@ -1,10 +1,10 @@
 """`bench report`: paper-style tables, figures and a README from benchmark run folders.
 
 ``bench report RUN_DIR... --out reports/`` loads each run's ``summary.json`` (schema and loading:
-benchmark.summary) and calls :func:`build_reports`, which writes Tables I-III (benchmark.tables,
-rendered by benchmark.render) as Markdown and LaTeX, the figures (benchmark.figures) and a
+benchmark.report.summary) and calls :func:`build_reports`, which writes Tables I-III (benchmark.report.tables,
+rendered by benchmark.report.render) as Markdown and LaTeX, the figures (benchmark.report.figures) and a
 README.md that says which command and which run folder produced every number. Numbers in the
-tables come only from those summaries, or from benchmark.paper, which quotes the paper and is
+tables come only from those summaries, or from benchmark.report.paper, which quotes the paper and is
 always labelled "paper".
 """
 
@@ -13,10 +13,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from benchmark.figures import plot_latency_vs_flops, plot_success_by_family
-from benchmark.render import render_latex, render_markdown
-from benchmark.summary import load_summary
-from benchmark.tables import (
+from benchmark.report.figures import plot_latency_vs_flops, plot_success_by_family
+from benchmark.report.render import render_latex, render_markdown
+from benchmark.report.summary import load_summary
+from benchmark.report.tables import (
     NO_VALUE,
     PRIVILEGED_MARK,
     InstructionCounts,
@@ -129,8 +129,7 @@ def build_reports(
     raises :class:`SummaryError` naming the file and key). ``command`` is the command line that
     invoked the report; it is printed under each table. ``instruction_counts`` (a mapping
     ``family -> split -> int`` or a callable returning one) supplies Table I; by default the
-    counts come from ``tasks.instructions.instruction_set``, and when that cannot be imported
-    only the paper's counts are shown, with a note.
+    counts come from ``tasks.instructions.instruction_set``.
 
     Returns the written paths (tables, figures, then README.md).
     """

@@ -18,7 +18,7 @@ Caveats that apply to every number produced here:
   measured in the same run (same machine, same thread count); never gate on milliseconds.
 
 torch is an optional dependency: it is imported inside the functions, never at module import,
-so that ``benchmark.summary`` can use :class:`Capacity` without torch installed.
+so that ``benchmark.report.summary`` can use :class:`Capacity` without torch installed.
 """
 
 from __future__ import annotations
@@ -28,8 +28,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
-if TYPE_CHECKING:  # only for type checkers; keeps torch out of the import path
+if TYPE_CHECKING:  # only for type checkers; keeps torch (and the simulator) out of the import path
     import torch
+
+    from tasks.env import TaskSpec
+    from tasks.instructions import Instruction
 
 
 @dataclass
@@ -274,3 +277,21 @@ def measure_capacity(
         compiled=compiled,
         device=_describe_device(module),
     )
+
+
+def measure_policy_capacity(policy: Any, spec: TaskSpec, custom: tuple[Instruction, ...] | None = None,
+                            threads: int | None = None) -> Capacity:
+    """measure_capacity on one `policy.act` call, on the observation after reset of `spec`, captioned
+    with the instruction of the first move the policy would execute."""
+    from tasks.env import FoldingEnv
+
+    env = FoldingEnv(spec, custom_instructions=custom)
+    try:
+        observation = env.reset().observation
+        instruction = next((p.instruction for p in env.plan if p.actor == "policy"), observation.instruction)
+        observation = observation._replace(instruction=instruction)
+        privileged_env = env if policy.privileged else None
+        return measure_capacity(policy.torch_module(), lambda: policy.act(observation, privileged_env),
+                                threads=threads)
+    finally:
+        env.close()

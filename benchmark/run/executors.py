@@ -4,7 +4,7 @@ Every executor has the same small interface (:class:`Executor`): ``capacity`` (h
 at once), ``submit(task)``, ``in_flight()``, ``next_done()`` (blocks until at least one task is done
 and returns ``(task, outcome)`` pairs) and ``close()``. An outcome is the task's result, or
 :class:`WorkerDied` when the process running it died. Retrying is the scheduler's business
-(benchmark.runner), never the executor's.
+(benchmark.run.scheduler), never the executor's.
 
 - :class:`InProcessExecutor` (``--workers 1``): in this process, with the policy already loaded.
 - :class:`ProcessExecutor` (``--workers N``): N spawned processes. A dead worker breaks the whole pool;
@@ -20,23 +20,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from benchmark.episode import compute_reference, run_episode
-from benchmark.store import Reference
-from tasks.env import TaskSpec
+from benchmark.run.episode import compute_reference, run_episode
+from benchmark.run.options import RAY_MISSING, RunError, RunStopped
+from benchmark.run.store import Reference
+from tasks.env import PlannedStep, TaskSpec
 from tasks.instructions import Instruction
-
-EXECUTORS = ("local", "ray")
-RAY_MISSING = "--executor ray needs the optional dependency ray: pip install 'ray>=2.40' (or 'langfold[ray]')"
-
-
-class RunError(ValueError):
-    """Bad input (unknown name, missing file, ...): reported to the user, exit code 2."""
-
-
-class RunStopped(RuntimeError):
-    """The run stopped early (too many policy failures, workers that cannot start or that die computing
-    a reference); the store keeps what finished. Exit code 1."""
-
 
 @dataclass(frozen=True)
 class Task:
@@ -47,6 +35,7 @@ class Task:
     reference: Reference | None = None
     record_path: str | None = None
     job_index: int = -1
+    plan: tuple[PlannedStep, ...] | None = None   # planned once by benchmark.run.plan; None: plan here
 
     @property
     def ident(self) -> str:
@@ -95,12 +84,12 @@ def execute_task(task: Task, policy: Any = None, custom: tuple[Instruction, ...]
     if policy is None:
         custom = _WORKER.get("custom")
     if task.kind == "reference":
-        return compute_reference(task.spec, custom)
+        return compute_reference(task.spec, custom, task.plan)
     if policy is None:
         if "error" in _WORKER:
             raise RuntimeError(f"the worker could not load the policy: {_WORKER['error']}")
         policy = _WORKER["policy"]
-    return run_episode(task.spec, policy, task.reference, custom, task.record_path)
+    return run_episode(task.spec, policy, task.reference, custom, task.record_path, task.plan)
 
 
 def _worker_error() -> str | None:

@@ -12,14 +12,23 @@ Schema::
         PRIMARY KEY (family, split, instance, seed)
     references(key PRIMARY KEY, states, states_shape, failure, created_utc)
         the oracle's own rollout: float64 states after every move, shape (moves, N, 3)
-    invocations(id, started_utc, wall_s, episodes, actions, executor, workers)
-        one row per `bench run` that computed anything (throughput, and a resume audit trail)
+    invocations(id, started_utc, wall_s, episodes, actions, executor, workers, host, pid)
+        one row per `bench run`, updated with every episode it stores, so that a run killed and resumed
+        still counts every invocation's episodes and time (throughput, and a resume audit trail)
+    claims(family, split, instance, seed, owner, host, pid, heartbeat) PRIMARY KEY (family, split, instance, seed)
+        the episodes a `bench run` process is computing right now; several processes (on one machine or
+        several sharing the folder) evaluate one run together by claiming episodes. A claim whose
+        heartbeat is older than CLAIM_STALE_S, or whose process on this host is gone, is taken over.
 """
 from __future__ import annotations
 
 import hashlib
 import json
+import os
+import socket
 import sqlite3
+import time
+import uuid
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -29,6 +38,10 @@ from typing import Any
 import numpy as np
 
 STORE_FILENAME = "results.sqlite"
+# A claim not refreshed for this long belongs to a process that died (or lost the folder): taken over.
+# The scheduler refreshes its claims every time an episode or reference finishes; the longest episode
+# (trousers, arm mode) takes about a minute.
+CLAIM_STALE_S = 600.0
 
 EpisodeKey = tuple[str, str, int, int]   # (family, split, instance, seed)
 
@@ -65,13 +78,55 @@ CREATE TABLE IF NOT EXISTS invocations (
     episodes INTEGER NOT NULL,
     actions INTEGER NOT NULL,
     executor TEXT NOT NULL,
-    workers INTEGER NOT NULL
+    workers INTEGER NOT NULL,
+    host TEXT NOT NULL DEFAULT '',
+    pid INTEGER NOT NULL DEFAULT 0
+);
+CREATE TABLE IF NOT EXISTS claims (
+    family TEXT NOT NULL,
+    split TEXT NOT NULL,
+    instance INTEGER NOT NULL,
+    seed INTEGER NOT NULL,
+    owner TEXT NOT NULL,
+    host TEXT NOT NULL,
+    pid INTEGER NOT NULL,
+    heartbeat REAL NOT NULL,
+    PRIMARY KEY (family, split, instance, seed)
 );
 """
 
 
 class ConfigMismatchError(ValueError):
     """The run folder holds results of another configuration."""
+
+
+class StoreError(ValueError):
+    """The store file cannot be used (not an SQLite database, unreadable); the message names the file."""
+
+
+@dataclass(frozen=True)
+class Claimant:
+    """One `bench run` process, as its claims name it: a unique owner id, its host and process id."""
+    owner: str
+    host: str
+    pid: int
+
+    @classmethod
+    def this_process(cls) -> "Claimant":
+        return cls(uuid.uuid4().hex, socket.gethostname(), os.getpid())
+
+    def describe(self) -> str:
+        return f"process {self.pid} on {self.host}"
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:   # it exists, under another user
+        return True
+    return True
 
 
 def canonical_json(value: Any) -> str:
@@ -119,7 +174,8 @@ class Reference:
 
 
 class Store:
-    """Results of one run folder. Only one process (the runner's parent) writes to it."""
+    """Results of one run folder. Within one `bench run` only the parent process writes to it; several
+    `bench run` processes may share it, each computing the episodes it claims."""
 
     def __init__(self, run_dir: str | Path, config: Mapping[str, Any], versions: Mapping[str, str]):
         self.run_dir = Path(run_dir)
@@ -128,13 +184,26 @@ class Store:
         self.config = json.loads(canonical_json(config))   # normalised: tuples become lists, as when read back
         self.config_hash = config_hash(self.config)
         # isolation_level=None: we open and commit transactions explicitly, one per episode.
-        self._db = sqlite3.connect(self.path, isolation_level=None, timeout=30.0)
-        self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute("PRAGMA synchronous=FULL")   # a commit survives power loss, not only SIGKILL
-        self._db.executescript(_SCHEMA)
-        self._claim(dict(versions))
+        self._db = None
+        try:
+            self._db = sqlite3.connect(self.path, isolation_level=None, timeout=30.0)
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=FULL")   # a commit survives power loss, not only SIGKILL
+            self._db.executescript(_SCHEMA)
+            self._migrate()
+        except sqlite3.DatabaseError as error:
+            self.close()
+            raise StoreError(f"{self.path}: not a usable results store ({error})") from None
+        self._check_config(dict(versions))
 
-    def _claim(self, versions: dict[str, str]) -> None:
+    def _migrate(self) -> None:
+        """Stores written before claims existed lack the invocation's host and pid columns."""
+        columns = {row[1] for row in self._db.execute("PRAGMA table_info(invocations)")}
+        for name, kind in (("host", "TEXT NOT NULL DEFAULT ''"), ("pid", "INTEGER NOT NULL DEFAULT 0")):
+            if name not in columns:
+                self._db.execute(f"ALTER TABLE invocations ADD COLUMN {name} {kind}")
+
+    def _check_config(self, versions: dict[str, str]) -> None:
         row = self._db.execute("SELECT config_json FROM run WHERE id = 1").fetchone()
         if row is None:
             with self._transaction():
@@ -158,14 +227,56 @@ class Store:
         rows = self._db.execute("SELECT family, split, instance, seed FROM episodes")
         return {(f, s, int(i), int(seed)) for f, s, i, seed in rows}
 
-    def put_episode(self, record: Mapping[str, Any], particles: np.ndarray) -> None:
-        """Commits one finished episode (record without particles, particles as a float64 blob)."""
+    def put_episode(self, record: Mapping[str, Any], particles: np.ndarray, claimant: Claimant | None = None,
+                    invocation: tuple[int, float] | None = None) -> bool:
+        """Commits one finished episode (record without particles, particles as a float64 blob), releases
+        its claim and adds it to the invocation (id, wall seconds so far) in the same transaction. False,
+        storing nothing, when another process stored the episode first (after taking over a claim of
+        ours that looked stale: the result is the same, episodes being deterministic)."""
         key = (record["family"], record["split"], int(record["instance"]), int(record["seed"]))
         blob, shape = _to_blob(particles)
         with self._transaction():
-            # INSERT, not REPLACE: a key finished twice would be a scheduling bug, and must be loud.
+            if self._db.execute("SELECT 1 FROM episodes WHERE family = ? AND split = ? AND instance = ? AND seed = ?",
+                                key).fetchone() is not None:
+                if claimant is None:   # a single writer finishing a key twice is a scheduling bug: loud
+                    raise sqlite3.IntegrityError(f"episode {key} is already stored in {self.path}")
+                return False
             self._db.execute("INSERT INTO episodes VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                              (*key, canonical_json(dict(record)), blob, shape, _now()))
+            self._db.execute("DELETE FROM claims WHERE family = ? AND split = ? AND instance = ? AND seed = ?", key)
+            if invocation is not None:
+                ident, wall_s = invocation
+                self._db.execute("UPDATE invocations SET episodes = episodes + 1, actions = actions + ?, wall_s = ? "
+                                 "WHERE id = ?", (int(record["moves_done"]), wall_s, ident))
+        return True
+
+    # -- claims: several processes on one run folder ------------------------------------------------
+    def claim(self, spec: Any, claimant: Claimant, stale_s: float = CLAIM_STALE_S) -> str | None:
+        """Claims the episode of `spec` for `claimant`: None when claimed (or already its own), else who
+        holds it ("finished", or the holder's process and host)."""
+        key = (spec.family, spec.split, int(spec.instance), int(spec.seed))
+        where = "family = ? AND split = ? AND instance = ? AND seed = ?"
+        now = time.time()
+        with self._transaction():
+            if self._db.execute(f"SELECT 1 FROM episodes WHERE {where}", key).fetchone() is not None:
+                return "finished"
+            row = self._db.execute(f"SELECT owner, host, pid, heartbeat FROM claims WHERE {where}", key).fetchone()
+            if row is not None and row[0] != claimant.owner:
+                owner, host, pid, heartbeat = row
+                gone = host == claimant.host and not _process_alive(int(pid))
+                if not gone and now - heartbeat < stale_s:
+                    return Claimant(owner, host, int(pid)).describe()
+            self._db.execute("INSERT OR REPLACE INTO claims VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                             (*key, claimant.owner, claimant.host, claimant.pid, now))
+        return None
+
+    def refresh_claims(self, claimant: Claimant) -> None:
+        with self._transaction():
+            self._db.execute("UPDATE claims SET heartbeat = ? WHERE owner = ?", (time.time(), claimant.owner))
+
+    def release_claims(self, claimant: Claimant) -> None:
+        with self._transaction():
+            self._db.execute("DELETE FROM claims WHERE owner = ?", (claimant.owner,))
 
     def records(self) -> Iterator[dict]:
         """Every stored episode record (no particles), in key order."""
@@ -191,16 +302,25 @@ class Store:
         return Reference(list(_from_blob(row[0], row[1])), row[2])
 
     # -- invocations -----------------------------------------------------------------------------
-    def add_invocation(self, started_utc: str, wall_s: float, episodes: int, actions: int,
-                       executor: str, workers: int) -> None:
+    def start_invocation(self, started_utc: str, executor: str, workers: int, claimant: Claimant) -> int:
+        """A row for this `bench run`, counted up by put_episode: a kill loses none of its episodes."""
         with self._transaction():
-            self._db.execute("INSERT INTO invocations (started_utc, wall_s, episodes, actions, executor, workers) "
-                             "VALUES (?, ?, ?, ?, ?, ?)", (started_utc, wall_s, episodes, actions, executor, workers))
+            cursor = self._db.execute(
+                "INSERT INTO invocations (started_utc, wall_s, episodes, actions, executor, workers, host, pid) "
+                "VALUES (?, 0, 0, 0, ?, ?, ?, ?)", (started_utc, executor, workers, claimant.host, claimant.pid))
+        return int(cursor.lastrowid)
+
+    def end_invocation(self, ident: int, wall_s: float) -> None:
+        """The invocation's final wall time; one that stored no episode is removed (it computed nothing)."""
+        with self._transaction():
+            self._db.execute("UPDATE invocations SET wall_s = ? WHERE id = ? AND episodes > 0", (wall_s, ident))
+            self._db.execute("DELETE FROM invocations WHERE id = ? AND episodes = 0", (ident,))
 
     def invocations(self) -> list[dict]:
-        rows = self._db.execute("SELECT started_utc, wall_s, episodes, actions, executor, workers "
-                                "FROM invocations ORDER BY id").fetchall()
-        keys = ("started_utc", "wall_s", "episodes", "actions", "executor", "workers")
+        """The invocations that stored episodes, oldest first."""
+        rows = self._db.execute("SELECT started_utc, wall_s, episodes, actions, executor, workers, host, pid "
+                                "FROM invocations WHERE episodes > 0 ORDER BY id").fetchall()
+        keys = ("started_utc", "wall_s", "episodes", "actions", "executor", "workers", "host", "pid")
         return [dict(zip(keys, row)) for row in rows]
 
     def close(self) -> None:
@@ -227,12 +347,15 @@ class ReferenceCache:
     def __init__(self, path: str | Path, simulator_version: str):
         self.path = Path(path)
         self.simulator_version = simulator_version
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._db = sqlite3.connect(self.path, isolation_level=None, timeout=60.0)
-        self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute('CREATE TABLE IF NOT EXISTS "references" (key TEXT NOT NULL, simulator TEXT NOT NULL, '
-                         'states BLOB NOT NULL, states_shape TEXT NOT NULL, failure TEXT, created_utc TEXT NOT NULL, '
-                         'PRIMARY KEY (key, simulator))')
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._db = sqlite3.connect(self.path, isolation_level=None, timeout=60.0)
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute('CREATE TABLE IF NOT EXISTS "references" (key TEXT NOT NULL, simulator TEXT NOT NULL, '
+                             'states BLOB NOT NULL, states_shape TEXT NOT NULL, failure TEXT, created_utc TEXT NOT NULL, '
+                             'PRIMARY KEY (key, simulator))')
+        except (OSError, sqlite3.DatabaseError) as error:
+            raise StoreError(f"{self.path}: not a usable reference cache ({error})") from None
 
     def get(self, key: str) -> Reference | None:
         row = self._db.execute('SELECT states, states_shape, failure FROM "references" WHERE key = ? AND simulator = ?',

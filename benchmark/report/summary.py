@@ -1,7 +1,7 @@
 """summary.json: the one file per evaluation run that reports are built from.
 
 Every evaluation run writes one ``summary.json`` into its run folder (via :func:`write_summary`);
-``bench report`` reads them back (via :func:`load_summary`, see benchmark.report). Rows are
+``bench report`` reads them back (via :func:`load_summary`, see benchmark.report.build). Rows are
 aggregated from per-episode records by :func:`summary_rows`; :func:`make_summary` assembles and
 validates a whole summary.
 
@@ -24,7 +24,7 @@ Top level (all keys required unless marked optional; extra keys are allowed and 
     versions      {str: str} package versions, e.g. {"langfold": "0.1.0", "mujoco": "4.0.1", "python": ...}
     command       str        the command line that produced the run
     rows          [row]      one per evaluated (family, split); see below; built by summary_rows()
-    capacity      obj|null   benchmark.capacity.Capacity.to_dict(), or null when not measured
+    capacity      obj|null   benchmark.run.capacity.Capacity.to_dict(), or null when not measured
     throughput    obj        {"episodes_per_min": float, "actions_per_min": float, "wall_s": float}
     text_encoder  str|null   (optional) name of the language encoder the policy used
     image_size    int|[int, int]|null  (optional) observation image size in pixels (H, W)
@@ -59,8 +59,7 @@ from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from benchmark.capacity import Capacity
-from benchmark.stats import wilson_interval
+from benchmark.report.stats import wilson_interval
 from tasks.names import EPISODE_SPLITS, FAMILY_IDS
 
 SCHEMA_VERSION = 2
@@ -162,7 +161,7 @@ def make_summary(
     throughput: Mapping[str, float],
     checkpoint: str | None = None,
     demos: int | None = None,
-    capacity: Capacity | Mapping[str, Any] | None = None,
+    capacity: Any = None,
     text_encoder: str | None = None,
     image_size: int | tuple[int, int] | None = None,
     known_failure_reasons: Iterable[str] = (),
@@ -184,7 +183,9 @@ def make_summary(
         "versions": dict(versions),
         "command": command,
         "rows": summary_rows(episodes, known_failure_reasons),
-        "capacity": capacity.to_dict() if isinstance(capacity, Capacity) else (None if capacity is None else dict(capacity)),
+        # A benchmark.run.capacity.Capacity (anything with to_dict), its dict, or None: the report wing
+        # reads capacity numbers, it never measures them.
+        "capacity": None if capacity is None else dict(capacity.to_dict() if hasattr(capacity, "to_dict") else capacity),
         "throughput": dict(throughput),
     }
     if text_encoder is not None:
@@ -282,7 +283,7 @@ _CAPACITY_TYPES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "compiled": (lambda v: isinstance(v, bool), "a bool"),
     "device": (lambda v: isinstance(v, str), "a string"),
 }
-# Must list exactly the fields of benchmark.capacity.Capacity (tests/test_report.py checks this).
+# Must list exactly the fields of benchmark.run.capacity.Capacity (tests/test_report.py checks this).
 
 
 def validate_summary(summary: Any, source: str | Path) -> None:

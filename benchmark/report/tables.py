@@ -2,7 +2,7 @@
 
 Table I counts instructions per family and split; Table II (with II-b and II-c) reports success per
 family and split; Table III reports model capacity. Our numbers come only from the summaries (see
-benchmark.summary); columns marked "paper" quote benchmark.paper.
+benchmark.report.summary); columns marked "paper" quote benchmark.paper.
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Union
 
-from benchmark.paper import PAPER_TABLE_I, PAPER_TABLE_III, POLICY_TO_PAPER_METHOD, paper_success
-from benchmark.render import Table
-from benchmark.summary import is_int
+from benchmark.report.paper import PAPER_TABLE_I, PAPER_TABLE_III, POLICY_TO_PAPER_METHOD, paper_success
+from benchmark.report.render import Table
+from benchmark.report.summary import is_int
 from tasks.names import CUSTOM_SPLIT, EPISODE_SPLITS, FAMILY_IDS, SPLITS
 
 FAMILY_TITLES = {
@@ -81,14 +81,8 @@ def resolve_instruction_counts(
         counts = instruction_counts() if callable(instruction_counts) else instruction_counts
         source = "the instruction counts passed to build_reports"
     else:
-        try:
-            # Imported here: the instruction module is optional for reporting and written separately.
-            from tasks.instructions import instruction_set
-        except ImportError as error:
-            return None, (
-                f"not available, `tasks.instructions.instruction_set` could not be imported ({error}); "
-                "only the paper's counts are shown"
-            )
+        from tasks.instructions import instruction_set   # imported here: it builds the phrasings on first use
+
         counts = {family: {split: len(instruction_set(family, split)) for split in SPLITS} for family in FAMILY_IDS}
         source = "`len(tasks.instructions.instruction_set(family, split))`"
     for family, by_split in counts.items():
