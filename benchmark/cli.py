@@ -209,10 +209,15 @@ def _report(args: argparse.Namespace, command: str) -> int:
     from benchmark.report.build import build_reports
     from benchmark.report.summary import SummaryError
 
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} is a file, not a folder")
     try:
-        written = build_reports([Path(d) for d in args.run_dirs], Path(args.out), command)
+        written = build_reports([Path(d) for d in args.run_dirs], out, command)
     except (SummaryError, FileNotFoundError) as error:
         raise UsageError(str(error)) from None
+    except OSError as error:   # e.g. an output file that cannot be written
+        raise UsageError(f"{error.filename}: {error.strerror}") from None
     for path in written:
         print(path)
     return 0

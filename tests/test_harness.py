@@ -226,6 +226,11 @@ def test_sigkill_then_resume_gives_every_episode_once(random_run: Path, tmp_path
     assert len(stored(out)) == 1
     assert bench("run", "--policy", "random", *SMALL, "--instances", 2, "--workers", 1, "--quiet", "--out", out) == 0
     assert comparable(out) == comparable(random_run)
+    # The killed invocation's episode and time count in the throughput as well as the resumed one's.
+    with sqlite3.connect(out / STORE_FILENAME) as db:
+        invocations = db.execute("SELECT episodes, wall_s FROM invocations ORDER BY id").fetchall()
+    assert [episodes for episodes, _ in invocations] == [1, 1] and all(wall > 0 for _, wall in invocations)
+    assert summary(out)["throughput"]["wall_s"] >= sum(wall for _, wall in invocations) - 1e-6
 
 
 def test_different_config_is_refused(oracle_run: Path, capsys) -> None:
@@ -365,3 +370,91 @@ def test_failing_policy_is_recorded(policy: str, kind: str, reason: str, categor
     assert not record["success"] and not record["policy_acted"]
     row, = summary(out)["rows"]
     assert row["failed_episodes"] == 1 and row["failure_reasons"] == {category: 1}
+
+
+# ---------------------------------------------------------------------------------------------------
+# Rough edges: each a one-line message naming the path and the problem, exit 2, no traceback
+# ---------------------------------------------------------------------------------------------------
+class BrokenInitPolicy(Policy):
+    name = "broken-init"
+
+    def __init__(self) -> None:
+        raise OSError("no GPU here")
+
+
+def one_line_error(capsys, *parts: str) -> None:
+    error = capsys.readouterr().err.strip()
+    assert "Traceback" not in error and "\n" not in error, error
+    for part in parts:
+        assert part in error, (part, error)
+
+
+def test_run_out_is_a_file(tmp_path: Path, capsys) -> None:
+    target = tmp_path / "a-file"
+    target.write_text("not a folder")
+    assert bench("run", "--policy", "oracle", *SMALL, "--instances", 1, "--out", target) == 2
+    one_line_error(capsys, str(target), "is a file, not a folder")
+    assert target.read_text() == "not a folder"
+
+
+def test_run_folder_whose_store_is_not_a_database(tmp_path: Path, capsys) -> None:
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / STORE_FILENAME).write_bytes(b"these are not the bytes of an SQLite file" * 100)
+    assert bench("run", "--policy", "oracle", *SMALL, "--instances", 1, "--out", run_dir) == 2
+    one_line_error(capsys, str(run_dir / STORE_FILENAME), "not a usable results store")
+
+
+def test_report_out_is_a_file(oracle_run: Path, tmp_path: Path, capsys) -> None:
+    target = tmp_path / "report.md"
+    target.write_text("mine")
+    assert bench("report", oracle_run, "--out", target) == 2
+    one_line_error(capsys, str(target), "is a file, not a folder")
+
+
+def test_summary_with_bytes_that_are_not_utf8(oracle_run: Path, tmp_path: Path, capsys) -> None:
+    run_dir = tmp_path / "copy"
+    run_dir.mkdir()
+    (run_dir / "summary.json").write_bytes((oracle_run / "summary.json").read_bytes().replace(b'"oracle"', b'"or\xffacle"', 1))
+    assert bench("report", run_dir, "--out", tmp_path / "reports") == 2
+    one_line_error(capsys, str(run_dir / "summary.json"), "not UTF-8")
+
+
+def test_policy_that_cannot_be_created_names_no_checkpoint(tmp_path: Path, capsys) -> None:
+    assert bench("run", "--policy", "tests.test_harness:BrokenInitPolicy", *SMALL, "--out", tmp_path / "run") == 2
+    error = capsys.readouterr().err
+    assert "cannot create policy 'tests.test_harness:BrokenInitPolicy' (no options): OSError: no GPU here" in error
+    assert "checkpoint" not in error
+
+
+@pytest.mark.slow
+def test_two_runs_on_one_folder_share_the_work(random_run: Path, tmp_path: Path) -> None:
+    """A second `bench run` on a folder that a first one is filling claims what is left instead of
+    repeating it: every episode is computed once, both finish, and the records are the usual ones."""
+    out = tmp_path / "run"
+    command = [sys.executable, "-m", "benchmark.cli", "run", "--policy", "random", *SMALL, "--instances", "2",
+               "--workers", "1", "--quiet", "--out", str(out)]
+    first = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and first.poll() is None:
+            try:
+                with sqlite3.connect(out / STORE_FILENAME, timeout=1) as db:
+                    if db.execute("SELECT COUNT(*) FROM claims").fetchone()[0] >= 1:
+                        break
+            except sqlite3.OperationalError:   # the file or table does not exist yet
+                pass
+            time.sleep(0.05)
+        second = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=300)
+        first_out, first_err = first.communicate(timeout=300)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    assert first.returncode == 0 and second.returncode == 0, (first_err, second.stderr)
+    computed = [int(line.split(" computed now")[0].rsplit(" ", 1)[-1])
+                for line in (first_out + second.stdout).splitlines() if "computed now" in line]
+    assert len(computed) == 2 and sum(computed) == 2, computed
+    assert comparable(out) == comparable(random_run)
+    with sqlite3.connect(out / STORE_FILENAME) as db:
+        assert db.execute("SELECT COUNT(*) FROM claims").fetchone()[0] == 0
+        assert db.execute("SELECT SUM(episodes) FROM invocations").fetchone()[0] == 2

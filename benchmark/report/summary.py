@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -362,8 +363,11 @@ def write_summary(run_dir: str | Path, summary: Mapping[str, Any]) -> Path:
     path = _summary_path(run_dir)
     validate_summary(summary, path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    # allow_nan=False: NaN/Infinity are not JSON and would break other readers.
-    path.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    # allow_nan=False: NaN/Infinity are not JSON and would break other readers. Written beside and renamed,
+    # so that a reader (or a second process sharing the run folder) never sees half a file.
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    temporary.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    temporary.replace(path)
     return path
 
 
@@ -373,7 +377,13 @@ def load_summary(run_dir: str | Path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no {SUMMARY_FILENAME} here (is this a run folder?)")
     try:
-        summary = json.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as error:
+        raise SummaryError(f"{path}: not UTF-8 text (byte {error.start}: {error.reason})") from None
+    except OSError as error:
+        raise SummaryError(f"{path}: cannot read ({error.strerror or error})") from None
+    try:
+        summary = json.loads(text)
     except json.JSONDecodeError as error:
         raise SummaryError(f"{path}: not valid JSON ({error})") from None
     validate_summary(summary, path)

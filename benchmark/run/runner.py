@@ -139,7 +139,7 @@ def run(options: RunOptions, stdout: TextIO | None = None, stderr: TextIO | None
                 executor = make_executor(options.executor, options.workers, options.policy, options.checkpoint,
                                          prepared.policy, prepared.custom, options.ray_address,
                                          options.policy_options)
-                invocation = store.start_invocation(datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                invocation = store.start_invocation(datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
                                                     options.executor, executor.capacity, claimant)
                 try:
                     scheduler = Scheduler(store, executor, progress, claimant, prepared.custom,
