@@ -1,4 +1,4 @@
-"""The scripted expert: picks the sub-task's keypoint and places it per REFERENCE section 1."""
+"""The scripted expert: picks the sub-task's keypoint and places it per docs/reference.md §1."""
 from __future__ import annotations
 
 from policies.base import Policy, PolicyOutput

@@ -128,7 +128,7 @@ def _grid_mesh(
 
 
 def _towel_keypoints(n_rows: int, n_cols: int) -> dict[str, tuple[int, int]]:
-    """Row-major 3x3 keypoint grid (REFERENCE order 0..8) of a full n_rows x n_cols vertex grid.
+    """Row-major 3x3 keypoint grid (docs/reference.md §1: order 0..8) of a full n_rows x n_cols vertex grid.
 
     Middles use node n // 2, the deterministic nearest-to-midpoint choice for even counts.
     """

@@ -1,7 +1,7 @@
 """MuJoCo scenes: a table plane, a flex cloth, a top-down depth camera and a gripper (arm or picker).
 
 Composed with dm_control's `mjcf` and compiled once per episode. Cloth settings are the ones measured to
-work on MuJoCo 4 (REFERENCE section 6): discrete integrator, CG solver, 5 ms steps, a light cloth with
+work on MuJoCo 4 (docs/reference.md §6): discrete integrator, CG solver, 5 ms steps, a light cloth with
 self-collision, a plane (not a box) for the table.
 """
 from __future__ import annotations
@@ -24,7 +24,7 @@ class ClothMaterial:
     """Shell material of the cloth; areal density makes garments as light per square metre as the towel."""
     areal_density_kg_m2: float = 0.06 / 0.30**2
     radius_m: float = 0.003
-    young_pa: float = 2e5      # 4x REFERENCE's 5e4: 4-16 % carry strain instead of 8-44 %, and half the simulation time
+    young_pa: float = 2e5      # 4x the 5e4 of docs/reference.md §6: 4-16 % carry strain instead of 8-44 %, and half the simulation time
     poisson: float = 0.2
     thickness_m: float = 1e-3
     damping: float = 1e-3

@@ -57,7 +57,7 @@ PAPER_TABLE_II: dict[str, dict[str, dict[str, dict[int, float]]]] = {
     },
 }
 
-#: Paper Table III as printed. Its "FLOPS(G)" column mixes conventions (REFERENCE section 5):
+#: Paper Table III as printed. Its "FLOPS(G)" column mixes conventions (docs/reference.md §5):
 #: the CLIPort figure is close to a MAC count (thop), the Foldsformer figure is 2 x MACs.
 #: The paper does not state the hardware of its timings (the Foldsformer time is from a GPU).
 PAPER_TABLE_III: dict[str, dict[str, float]] = {

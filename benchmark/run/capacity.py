@@ -1,7 +1,7 @@
 """Model capacity of a torch policy: parameters, MACs/FLOPs per action, and latency.
 
-This reproduces the paper's Table III columns with one fixed convention (see REFERENCE.md
-section 5): FLOPs are counted by ``torch.utils.flop_counter.FlopCounterMode``, which counts
+This reproduces the paper's Table III columns with one fixed convention (see docs/reference.md
+§5): FLOPs are counted by ``torch.utils.flop_counter.FlopCounterMode``, which counts
 2 FLOPs per multiply-accumulate, and MACs are reported as ``flops // 2`` beside them. The
 paper's own table mixes the two conventions, so always print both.
 
