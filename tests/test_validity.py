@@ -5,7 +5,6 @@ Also: what a policy may see, the policy options, and the simulator branch the ru
 """
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 import pytest
@@ -135,7 +134,7 @@ def test_oracle_branch_is_the_move_itself_and_leaves_no_trace(family, mode):
 # Honest inputs
 # ---------------------------------------------------------------------------------------------------
 def test_observation_holds_no_labels():
-    assert {f.name for f in dataclasses.fields(Observation)} == {"depth", "mask", "points", "camera", "instruction"}
+    assert set(Observation._fields) == {"depth", "mask", "points", "camera", "instruction"}
 
 
 class _Spy(Policy):
