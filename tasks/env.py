@@ -11,21 +11,24 @@ evaluated cloth was ever demonstrated): same spec, same cloth states, bit for bi
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import dm_env
 import numpy as np
 
 from tasks import instructions as instruction_sets
-from tasks.camera import CameraInfo, cloth_mask, visible_point_cloud
+from tasks.camera import cloth_mask, visible_point_cloud
 from tasks.cloth import ClothMesh, make_cloth
-from tasks.families import FAMILY_IDS, SPLITS, Move, SubTask, check_split, get_family, policy_acts
+from tasks.families import Move, SubTask, check_split, get_family, policy_acts
 from tasks.metrics import mean_particle_error
 from tasks.primitive import (Action, InvalidActionError, PickPlace, PrimitiveConfig, PrimitiveReport, TwoHanded,
                              UnstableSimulationError, check_stable, execute)
-from tasks.scene import MAX_ACTION_HEIGHT_M, MODES, WORKSPACE_HALF_M, Scene, SceneConfig
+from tasks.names import CUSTOM_SPLIT, FAMILY_IDS, MODES, SPLITS, STREAMS as STREAM_NAMES
+from tasks.scene import Scene, SceneConfig
+from tasks.specs import Observation, action_spec, observation_spec, to_action
 
-STREAMS = {"eval": 0, "train": 1}
+STREAMS = {name: index for index, name in enumerate(STREAM_NAMES)}   # a stream's index keys its seeds
 SETTLE_AT_RESET_S = 0.3       # let the cloth come to rest on the table before the first observation
 TRAIN_SHIFT_M = 0.02
 PLACE_MARGIN_M = 0.015       # the oracle stops this short of a target it would put a keypoint exactly on
@@ -43,7 +46,7 @@ class TaskSpec:
 
     def __post_init__(self) -> None:
         get_family(self.family)
-        if self.split != "custom":
+        if self.split != CUSTOM_SPLIT:
             check_split(self.split)
         if self.mode not in MODES:
             raise ValueError(f"unknown mode {self.mode!r}; accepted: {', '.join(MODES)}")
@@ -73,18 +76,6 @@ class PlannedStep:
     @property
     def last_of_subtask(self) -> bool:
         return self.move_index == len(self.subtask.steps) - 1
-
-
-@dataclass
-class Observation:
-    """What a policy sees. No labels: the family, sub-task and step index stay inside the environment
-    (a privileged policy reads them from the environment it is given), so a learned policy can only
-    know what to do from the instruction text and the images."""
-    depth: np.ndarray            # (H, W) float32, metres along the optical axis
-    mask: np.ndarray             # (H, W) bool, cloth pixels
-    points: np.ndarray           # (M, 3) visible cloth points in world metres, back-projected from depth
-    camera: CameraInfo
-    instruction: str
 
 
 @dataclass(frozen=True)
@@ -121,7 +112,7 @@ def custom_subtasks(family: str, custom: tuple[instruction_sets.Instruction, ...
 
 
 def plan_episode(spec: TaskSpec, custom: tuple[instruction_sets.Instruction, ...] | None = None) -> list[PlannedStep]:
-    """Who executes which move, with which instruction (REFERENCE section 2).
+    """Who executes which move, with which instruction (docs/reference.md §2).
 
     With a custom instruction file, instance i of a family is planned around the i-th of the sub-tasks
     the file covers (cyclically), in a sequence that contains it, and each sub-task with lines takes
@@ -135,8 +126,8 @@ def plan_episode(spec: TaskSpec, custom: tuple[instruction_sets.Instruction, ...
         subtasks = family.draw_sequence_containing(covered[int(spec.instance) % len(covered)], spec.rng(1))
         round_ = int(spec.instance) // len(covered)
     else:
-        subtasks = family.draw_sequence("seen" if spec.split == "custom" else spec.split, spec.rng(1))
-    rng = spec.rng(2, 0 if spec.split == "custom" else 1 + SPLITS.index(spec.split))
+        subtasks = family.draw_sequence("seen" if spec.split == CUSTOM_SPLIT else spec.split, spec.rng(1))
+    rng = spec.rng(2, 0 if spec.split == CUSTOM_SPLIT else 1 + SPLITS.index(spec.split))
     plan = []
     for subtask in subtasks:
         if custom is not None:
@@ -161,12 +152,13 @@ class FoldingEnv(dm_env.Environment):
     def __init__(self, spec: TaskSpec, scene_config: SceneConfig = SceneConfig(),
                  primitive_config: PrimitiveConfig = PrimitiveConfig(),
                  custom_instructions: tuple[instruction_sets.Instruction, ...] | None = None,
-                 reference_states: list[np.ndarray] | None = None):
+                 reference_states: list[np.ndarray] | None = None, plan: Sequence[PlannedStep] | None = None):
         self.spec = spec
         self.family = get_family(spec.family)
         self.scene_config = scene_config
         self.primitive_config = primitive_config
-        self.plan = plan_episode(spec, custom_instructions)
+        # `plan`: the episode's plan_episode(spec, custom_instructions), when the caller has made it already.
+        self.plan = plan_episode(spec, custom_instructions) if plan is None else list(plan)
         self.cloth, self.rotation_deg, self.shift_m = draw_cloth(spec)
         self._edges = self.cloth.edges()
         self._rest_lengths = self.cloth.rest_lengths()
@@ -194,13 +186,14 @@ class FoldingEnv(dm_env.Environment):
             return dm_env.TimeStep(dm_env.StepType.LAST, 0.0, 0.0, self.observation())
         return dm_env.restart(self.observation())
 
-    def step(self, action: Action) -> dm_env.TimeStep:
-        """Executes one move. Raises InvalidActionError (state unchanged) for an impossible action; an
-        unstable simulation ends the episode with `failure` set instead of raising."""
-        if self.scene is None:
-            raise RuntimeError("call reset() before step()")
-        if self._step >= len(self.plan) or self.failure is not None:
-            raise RuntimeError("the episode is over; call reset() to start again")
+    def step(self, action) -> dm_env.TimeStep:
+        """Executes one move: `action` is a PickPlace, a TwoHanded or arrays matching action_spec()
+        (tasks.specs). Raises InvalidActionError (state unchanged) for an impossible action; an unstable
+        simulation ends the episode with `failure` set instead of raising. As dm_env prescribes, a step
+        on a fresh environment, or after the last step, starts a new episode (the action is ignored)."""
+        if self.scene is None or self._step >= len(self.plan) or self.failure is not None:
+            return self.reset()
+        action = to_action(action)
         planned = self.plan[self._step]
         try:
             report = execute(self.scene, action, self._rest_lengths, self._edges, self.primitive_config,
@@ -216,16 +209,11 @@ class FoldingEnv(dm_env.Environment):
             return dm_env.termination(reward, self.observation())
         return dm_env.transition(reward, self.observation())
 
-    def observation_spec(self):
-        size = self.scene_config.image_size
-        return {"depth": dm_env.specs.Array((size, size), np.float32, "depth"),
-                "mask": dm_env.specs.Array((size, size), bool, "mask")}
+    def observation_spec(self) -> Observation:
+        return observation_spec(self.scene_config.image_size)
 
-    def action_spec(self):
-        # Rows: pick, place (x, y, z in metres); see PickPlace.validated for the exact rule.
-        low = np.array([[-WORKSPACE_HALF_M, -WORKSPACE_HALF_M, 0.0]] * 2)
-        high = np.array([[WORKSPACE_HALF_M, WORKSPACE_HALF_M, MAX_ACTION_HEIGHT_M]] * 2)
-        return dm_env.specs.BoundedArray((2, 3), np.float64, low, high, "pick_place")
+    def action_spec(self) -> dict:
+        return action_spec()
 
     def close(self) -> None:
         if self.scene is not None:

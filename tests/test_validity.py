@@ -5,14 +5,13 @@ Also: what a policy may see, the policy options, and the simulator branch the ru
 """
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 import pytest
 
 import tasks  # noqa: F401  (chooses the headless GL backend before mujoco loads)
 from benchmark.cli import main
-from benchmark.episode import compute_reference, run_episode
+from benchmark.run.episode import compute_reference, run_episode
 from policies.base import Policy, PolicyOutput
 from policies.registry import PolicyLoadError, load_policy
 from tasks.env import FoldingEnv, Observation, TaskSpec
@@ -135,7 +134,7 @@ def test_oracle_branch_is_the_move_itself_and_leaves_no_trace(family, mode):
 # Honest inputs
 # ---------------------------------------------------------------------------------------------------
 def test_observation_holds_no_labels():
-    assert {f.name for f in dataclasses.fields(Observation)} == {"depth", "mask", "points", "camera", "instruction"}
+    assert set(Observation._fields) == {"depth", "mask", "points", "camera", "instruction"}
 
 
 class _Spy(Policy):
@@ -188,7 +187,7 @@ def test_an_impossible_oracle_action_is_not_the_policy_s_and_does_not_crash_the_
     # A random policy dragged the cloth so that the oracle's next pick lay at x = 0.37 m: comparing the
     # two actions raised and stopped the whole run. Now the comparison says "different", and the branch
     # records the oracle's failure.
-    from benchmark.episode import _same_action
+    from benchmark.run.episode import _same_action
     from tasks.primitive import PickPlace
     inside = PickPlace(np.array([0.1, 0.0, 0.0]), np.array([0.2, 0.0, 0.0]))
     outside = PickPlace(np.array([0.37, 0.0, 0.0]), np.array([0.2, 0.0, 0.0]))

@@ -1,7 +1,7 @@
 """summary.json: the one file per evaluation run that reports are built from.
 
 Every evaluation run writes one ``summary.json`` into its run folder (via :func:`write_summary`);
-``bench report`` reads them back (via :func:`load_summary`, see benchmark.report). Rows are
+``bench report`` reads them back (via :func:`load_summary`, see benchmark.report.build). Rows are
 aggregated from per-episode records by :func:`summary_rows`; :func:`make_summary` assembles and
 validates a whole summary.
 
@@ -24,24 +24,24 @@ Top level (all keys required unless marked optional; extra keys are allowed and 
     versions      {str: str} package versions, e.g. {"langfold": "0.1.0", "mujoco": "4.0.1", "python": ...}
     command       str        the command line that produced the run
     rows          [row]      one per evaluated (family, split); see below; built by summary_rows()
-    capacity      obj|null   benchmark.capacity.Capacity.to_dict(), or null when not measured
+    capacity      obj|null   benchmark.run.capacity.Capacity.to_dict(), or null when not measured
     throughput    obj        {"episodes_per_min": float, "actions_per_min": float, "wall_s": float}
     text_encoder  str|null   (optional) name of the language encoder the policy used
     image_size    int|[int, int]|null  (optional) observation image size in pixels (H, W)
 
 Row::
 
-    family            str    one of FAMILIES: corner, triangle, half, tshirt, trousers
-    split             str    one of ROW_SPLITS: seen, unseen-instructions, unseen-tasks, custom
+    family            str    one of FAMILY_IDS: corner, triangle, half, tshirt, trousers
+    split             str    one of EPISODE_SPLITS: seen, unseen-instructions, unseen-tasks, custom
                              ("custom": a run with --instructions FILE, the user's own phrasings)
     episodes          int    >= 1, episodes counted in this cell (those whose plan gives the policy at least one move)
     successes         int    episodes that pass rules.success (the headline rule)
     success_rate      float  successes / episodes
     ci95              [lo, hi]  Wilson 95% interval of success_rate (fractions)
-    paper_successes   int    episodes that pass rules.paper (final mean particle error < 0.0125 m)
+    paper_successes   int    episodes that pass rules.paper (the final state's mean particle error)
     paper_success_rate float paper_successes / episodes
     paper_ci95        [lo, hi]  Wilson 95% interval of paper_success_rate
-    iou_successes     int    episodes that pass rules.iou (final cloth-mask IoU vs the oracle rollout > 0.9)
+    iou_successes     int    episodes that pass rules.iou (the final cloth-mask IoU vs the oracle rollout)
     iou_success_rate  float  iou_successes / episodes
     iou_ci95          [lo, hi]  Wilson 95% interval of iou_success_rate
     mean_error_m      float|null  mean final particle error over episodes that reported one
@@ -55,22 +55,17 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from benchmark.capacity import Capacity
-from benchmark.stats import wilson_interval
+from benchmark.report.stats import wilson_interval
+from tasks.names import EPISODE_SPLITS, FAMILY_IDS
 
 SCHEMA_VERSION = 2
 SUMMARY_FILENAME = "summary.json"
 
-FAMILIES: tuple[str, ...] = ("corner", "triangle", "half", "tshirt", "trousers")
-#: The three standard splits (the paper's); Table I counts instructions for these.
-SPLITS: tuple[str, ...] = ("seen", "unseen-instructions", "unseen-tasks")
-CUSTOM_SPLIT = "custom"
-#: Every split a row may have, in the order rows and tables list them.
-ROW_SPLITS: tuple[str, ...] = SPLITS + (CUSTOM_SPLIT,)
 
 
 class SummaryError(ValueError):
@@ -105,7 +100,7 @@ def summary_rows(episodes: Iterable[Mapping[str, Any]], known_failure_reasons: I
     failure reason stays in the denominator as a non-success. ``known_failure_reasons`` are
     listed with a zero count when they did not occur, so that rows share the same keys.
 
-    Rows are ordered by :data:`FAMILIES`, then :data:`ROW_SPLITS`.
+    Rows are ordered by :data:`FAMILY_IDS`, then :data:`EPISODE_SPLITS`.
     """
     known = list(known_failure_reasons)
     cells: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
@@ -114,10 +109,10 @@ def summary_rows(episodes: Iterable[Mapping[str, Any]], known_failure_reasons: I
             if key not in record:
                 raise ValueError(f"episode record {index}: missing key '{key}'")
         family, split = record["family"], record["split"]
-        if family not in FAMILIES:
-            raise ValueError(f"episode record {index}: unknown family {family!r}; expected one of {FAMILIES}")
-        if split not in ROW_SPLITS:
-            raise ValueError(f"episode record {index}: unknown split {split!r}; expected one of {ROW_SPLITS}")
+        if family not in FAMILY_IDS:
+            raise ValueError(f"episode record {index}: unknown family {family!r}; expected one of {FAMILY_IDS}")
+        if split not in EPISODE_SPLITS:
+            raise ValueError(f"episode record {index}: unknown split {split!r}; expected one of {EPISODE_SPLITS}")
         for key in ("success", "paper_success", "iou_success"):
             if not _is_bool(record[key]):
                 raise ValueError(f"episode record {index}: '{key}' must be a bool, got {record[key]!r}")
@@ -130,8 +125,8 @@ def summary_rows(episodes: Iterable[Mapping[str, Any]], known_failure_reasons: I
         cells.setdefault((family, split), []).append(record)
 
     rows = []
-    for family in FAMILIES:
-        for split in ROW_SPLITS:
+    for family in FAMILY_IDS:
+        for split in EPISODE_SPLITS:
             records = cells.get((family, split))
             if not records:
                 continue
@@ -167,7 +162,7 @@ def make_summary(
     throughput: Mapping[str, float],
     checkpoint: str | None = None,
     demos: int | None = None,
-    capacity: Capacity | Mapping[str, Any] | None = None,
+    capacity: Any = None,
     text_encoder: str | None = None,
     image_size: int | tuple[int, int] | None = None,
     known_failure_reasons: Iterable[str] = (),
@@ -189,7 +184,9 @@ def make_summary(
         "versions": dict(versions),
         "command": command,
         "rows": summary_rows(episodes, known_failure_reasons),
-        "capacity": capacity.to_dict() if isinstance(capacity, Capacity) else (None if capacity is None else dict(capacity)),
+        # A benchmark.run.capacity.Capacity (anything with to_dict), its dict, or None: the report wing
+        # reads capacity numbers, it never measures them.
+        "capacity": None if capacity is None else dict(capacity.to_dict() if hasattr(capacity, "to_dict") else capacity),
         "throughput": dict(throughput),
     }
     if text_encoder is not None:
@@ -201,9 +198,9 @@ def make_summary(
 
 
 def default_rules() -> dict[str, dict]:
-    """The rules of tasks.metrics, in the form summaries record them."""
-    from tasks.metrics import IOU_RULE, MOVE_RULE, PAPER_RULE
-    return {"success": MOVE_RULE.describe(), "paper": dict(PAPER_RULE), "iou": dict(IOU_RULE)}
+    """The rules of tasks.metrics, in the form summaries record them (name, thresholds, text)."""
+    from tasks.metrics import RULES
+    return {key: rule.describe() for key, rule in RULES.items()}
 
 
 class _Checker:
@@ -240,9 +237,9 @@ def _check_interval(c: _Checker, value: Any, rate: float, key: str) -> None:
 def _check_row(c: _Checker, row: Any, prefix: str) -> tuple[str, str]:
     c.check(isinstance(row, Mapping), prefix.rstrip("."), "an object", row)
     family = c.get(row, "family", prefix)
-    c.check(family in FAMILIES, prefix + "family", f"one of {FAMILIES}", family)
+    c.check(family in FAMILY_IDS, prefix + "family", f"one of {FAMILY_IDS}", family)
     split = c.get(row, "split", prefix)
-    c.check(split in ROW_SPLITS, prefix + "split", f"one of {ROW_SPLITS}", split)
+    c.check(split in EPISODE_SPLITS, prefix + "split", f"one of {EPISODE_SPLITS}", split)
     episodes = c.get(row, "episodes", prefix)
     c.check(is_int(episodes) and episodes >= 1, prefix + "episodes", "an integer >= 1", episodes)
     for count_key, rate_key, ci_key, _ in _COUNTS:
@@ -287,7 +284,7 @@ _CAPACITY_TYPES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "compiled": (lambda v: isinstance(v, bool), "a bool"),
     "device": (lambda v: isinstance(v, str), "a string"),
 }
-# Must list exactly the fields of benchmark.capacity.Capacity (tests/test_report.py checks this).
+# Must list exactly the fields of benchmark.run.capacity.Capacity (tests/test_report.py checks this).
 
 
 def validate_summary(summary: Any, source: str | Path) -> None:
@@ -366,8 +363,11 @@ def write_summary(run_dir: str | Path, summary: Mapping[str, Any]) -> Path:
     path = _summary_path(run_dir)
     validate_summary(summary, path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    # allow_nan=False: NaN/Infinity are not JSON and would break other readers.
-    path.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    # allow_nan=False: NaN/Infinity are not JSON and would break other readers. Written beside and renamed,
+    # so that a reader (or a second process sharing the run folder) never sees half a file.
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    temporary.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    temporary.replace(path)
     return path
 
 
@@ -377,7 +377,13 @@ def load_summary(run_dir: str | Path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no {SUMMARY_FILENAME} here (is this a run folder?)")
     try:
-        summary = json.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as error:
+        raise SummaryError(f"{path}: not UTF-8 text (byte {error.start}: {error.reason})") from None
+    except OSError as error:
+        raise SummaryError(f"{path}: cannot read ({error.strerror or error})") from None
+    try:
+        summary = json.loads(text)
     except json.JSONDecodeError as error:
         raise SummaryError(f"{path}: not valid JSON ({error})") from None
     validate_summary(summary, path)

@@ -4,9 +4,9 @@ Scoring (the rules are defined, with their thresholds, in tasks/metrics.py):
 
     success       = policy_acted and no failure and every policy move passes MOVE_RULE, each judged against
                     the oracle's move run on a branch from the very state the policy acted on
-    paper_success = policy_acted and no failure and final mean particle error vs the oracle's full rollout
-                    < SUCCESS_ERROR_M (the paper's rule)
-    iou_success   = policy_acted and no failure and final top-down mask IoU vs that rollout > SUCCESS_IOU
+    paper_success = policy_acted and no failure and PAPER_RULE passes the final mean particle error vs the
+                    oracle's full rollout (the paper's rule)
+    iou_success   = policy_acted and no failure and IOU_RULE passes the final top-down mask IoU vs that rollout
 
 Per-move errors against the reference after the same move are recorded for analysis, never scored.
 A policy that raises, returns a non-finite or unusable action, or an action the environment refuses
@@ -24,17 +24,16 @@ from typing import Any
 
 import numpy as np
 
-from benchmark.store import Reference
+from benchmark.run.store import Reference
 from policies.base import Policy, PolicyOutput
 from tasks.env import FoldingEnv, PlannedStep, TaskSpec, oracle_rollout, plan_episode
-from tasks.families import FAMILY_IDS, SPLITS
 from tasks.instructions import Instruction
-from tasks.metrics import SUCCESS_ERROR_M, SUCCESS_IOU, mask_iou, mean_particle_error, move_score, top_down_mask
+from tasks.metrics import IOU_RULE, PAPER_RULE, mask_iou, mean_particle_error, move_score, top_down_mask
+from tasks.names import EPISODE_SPLITS, FAMILY_IDS
 from tasks.primitive import Action, InvalidActionError, PickPlace, TwoHanded, hands_of
 
 # Keeps policy seeds apart from the environment's own streams (whose spawn keys start with 0 or 1).
 POLICY_SEED_DOMAIN = 1000
-EPISODE_SPLITS = (*SPLITS, "custom")
 GIF_FRAME_MS = 700
 
 # failure_kind values; "policy" and "action" (and the runner's "worker") are the policy's fault.
@@ -60,8 +59,10 @@ def reference_key(spec: TaskSpec, plan: Sequence[PlannedStep]) -> str:
     return f"{spec.family}/{spec.instance}/{spec.seed}/{spec.stream}/{spec.mode}/{subtasks}/{digest}"
 
 
-def compute_reference(spec: TaskSpec, custom_instructions: tuple[Instruction, ...] | None = None) -> Reference:
-    states, failure = oracle_rollout(spec, custom_instructions)
+def compute_reference(spec: TaskSpec, custom_instructions: tuple[Instruction, ...] | None = None,
+                      plan: Sequence[PlannedStep] | None = None) -> Reference:
+    """The oracle's own rollout of the episode's plan (planned here when not given)."""
+    states, failure = oracle_rollout(spec, custom_instructions, **({} if plan is None else {"plan": plan}))
     return Reference([np.asarray(s, dtype=np.float64) for s in states], failure)
 
 
@@ -164,8 +165,8 @@ class _Episode:
             "final_error_m": _finite_or_none(error), "final_iou": _finite_or_none(iou),
             "policy_acted": policy_acted, "policy_steps": self.policy_steps, "moves_done": len(self.actions),
             "success": bool(ok and self.move_scores and all(m["success"] for m in self.move_scores)),
-            "paper_success": bool(ok and error is not None and error < SUCCESS_ERROR_M),
-            "iou_success": bool(ok and iou is not None and iou > SUCCESS_IOU),
+            "paper_success": bool(ok and PAPER_RULE.passes(error)),
+            "iou_success": bool(ok and IOU_RULE.passes(iou)),
             "failure_kind": None if self.failure is None else self.failure[0],
             "failure_reason": None if self.failure is None else self.failure[1],
             "failure_category": None if self.failure is None else self.failure[2],
@@ -177,35 +178,39 @@ class _Episode:
 
 
 def failed_record(spec: TaskSpec, reference: Reference, custom_instructions: tuple[Instruction, ...] | None,
-                  kind: str, reason: str, category: str) -> dict:
+                  kind: str, reason: str, category: str, plan: Sequence[PlannedStep] | None = None) -> dict:
     """The record of an episode that could not run at all (no cloth state survives: no particles)."""
-    episode = _Episode(spec, plan_episode(spec, custom_instructions), reference)
+    if plan is None:
+        plan = plan_episode(spec, custom_instructions)
+    episode = _Episode(spec, plan, reference)
     episode.fail(kind, reason, category)
     return episode.finish(None, None, 0.0)
 
 
 def run_episode(spec: TaskSpec, policy: Policy, reference: Reference | None = None,
                 custom_instructions: tuple[Instruction, ...] | None = None,
-                record_path: str | Path | None = None) -> dict:
+                record_path: str | Path | None = None, plan: Sequence[PlannedStep] | None = None) -> dict:
     """Runs one episode and returns its record (JSON-serialisable except `final_particles`).
 
     `reference` is the oracle's rollout from the same initial state (computed here when not given);
-    `record_path` writes an animated GIF of the side camera after reset and after every move.
+    `record_path` writes an animated GIF of the side camera after reset and after every move; `plan` is
+    the episode's plan (tasks.env.plan_episode), made here when not given.
     """
     started = time.perf_counter()
+    if plan is None:
+        plan = plan_episode(spec, custom_instructions)
     if reference is None:
-        reference = compute_reference(spec, custom_instructions)
+        reference = compute_reference(spec, custom_instructions, plan)
     if reference.failure is not None:
         # Nothing to score against: the episode is not run (it would only measure the simulator).
         return failed_record(spec, reference, custom_instructions, "reference",
-                             f"oracle reference: {reference.failure}", "oracle reference failed")
-    plan = plan_episode(spec, custom_instructions)
+                             f"oracle reference: {reference.failure}", "oracle reference failed", plan)
     episode = _Episode(spec, plan, reference)
     if len(reference.states) != len(plan):
         raise ValueError(f"reference has {len(reference.states)} states for a plan of {len(plan)} moves "
                          f"(key {episode.record['reference_key']}): it belongs to another episode")
 
-    env = FoldingEnv(spec, custom_instructions=custom_instructions, reference_states=reference.states)
+    env = FoldingEnv(spec, custom_instructions=custom_instructions, reference_states=reference.states, plan=plan)
     frames: list[np.ndarray] = []
     try:
         timestep = env.reset()

@@ -1,10 +1,10 @@
 """`bench report`: paper-style tables, figures and a README from benchmark run folders.
 
 ``bench report RUN_DIR... --out reports/`` loads each run's ``summary.json`` (schema and loading:
-benchmark.summary) and calls :func:`build_reports`, which writes Tables I-III (benchmark.tables,
-rendered by benchmark.render) as Markdown and LaTeX, the figures (benchmark.figures) and a
+benchmark.report.summary) and calls :func:`build_reports`, which writes Tables I-III (benchmark.report.tables,
+rendered by benchmark.report.render) as Markdown and LaTeX, the figures (benchmark.report.figures) and a
 README.md that says which command and which run folder produced every number. Numbers in the
-tables come only from those summaries, or from benchmark.paper, which quotes the paper and is
+tables come only from those summaries, or from benchmark.report.paper, which quotes the paper and is
 always labelled "paper".
 """
 
@@ -13,10 +13,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from benchmark.figures import plot_latency_vs_flops, plot_success_by_family
-from benchmark.render import render_latex, render_markdown
-from benchmark.summary import load_summary
-from benchmark.tables import (
+from benchmark.report.figures import plot_latency_vs_flops, plot_success_by_family
+from benchmark.report.render import render_latex, render_markdown
+from benchmark.report.summary import load_summary
+from benchmark.report.tables import (
     NO_VALUE,
     PRIVILEGED_MARK,
     InstructionCounts,
@@ -79,9 +79,10 @@ def _differences_section(runs: list[Run]) -> list[str]:
         "very state the policy acted on, over the vertices that move is meant to move, as the summaries record "
         "it (" + "; ".join(rule_notes(runs, "success")) + "); `bench validate` (validity.md) shows it passes "
         "the oracle with 1.5-3 mm of noise and fails doing nothing, skipping a move, the mirrored sub-task and "
-        "a fold 3 cm off. The paper's rule (final mean particle error against the oracle's own rollout < "
-        "0.0125 m) is Table II-b; its public code also compares after every step and credits steps executed "
-        "by the oracle, which inflates scores. Mask IoU > 0.9 (the paper's real-robot metric) is Table II-c.",
+        "a fold 3 cm off. The paper's rule (" + "; ".join(rule_notes(runs, "paper")) + ") is Table II-b; its "
+        "public code also compares after every step and credits steps executed by the oracle, which inflates "
+        "scores. The mask IoU rule, the paper's real-robot metric (" + "; ".join(rule_notes(runs, "iou")) +
+        "), is Table II-c.",
         "- Hands: two-handed steps where the paper moves two pickers at once; in arm mode two Kinova Jaco arms.",
     ]
     for key, label, paper, show in (
@@ -128,8 +129,7 @@ def build_reports(
     raises :class:`SummaryError` naming the file and key). ``command`` is the command line that
     invoked the report; it is printed under each table. ``instruction_counts`` (a mapping
     ``family -> split -> int`` or a callable returning one) supplies Table I; by default the
-    counts come from ``tasks.instructions.instruction_set``, and when that cannot be imported
-    only the paper's counts are shown, with a note.
+    counts come from ``tasks.instructions.instruction_set``.
 
     Returns the written paths (tables, figures, then README.md).
     """

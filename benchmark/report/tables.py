@@ -2,7 +2,7 @@
 
 Table I counts instructions per family and split; Table II (with II-b and II-c) reports success per
 family and split; Table III reports model capacity. Our numbers come only from the summaries (see
-benchmark.summary); columns marked "paper" quote benchmark.paper.
+benchmark.report.summary); columns marked "paper" quote benchmark.paper.
 """
 
 from __future__ import annotations
@@ -12,9 +12,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Union
 
-from benchmark.paper import PAPER_TABLE_I, PAPER_TABLE_III, POLICY_TO_PAPER_METHOD, paper_success
-from benchmark.render import Table
-from benchmark.summary import CUSTOM_SPLIT, FAMILIES, ROW_SPLITS, SPLITS, is_int
+from benchmark.report.paper import PAPER_TABLE_I, PAPER_TABLE_III, POLICY_TO_PAPER_METHOD, paper_success
+from benchmark.report.render import Table
+from benchmark.report.summary import is_int
+from tasks.names import CUSTOM_SPLIT, EPISODE_SPLITS, FAMILY_IDS, SPLITS
 
 FAMILY_TITLES = {
     "corner": "corner",
@@ -80,15 +81,9 @@ def resolve_instruction_counts(
         counts = instruction_counts() if callable(instruction_counts) else instruction_counts
         source = "the instruction counts passed to build_reports"
     else:
-        try:
-            # Imported here: the instruction module is optional for reporting and written separately.
-            from tasks.instructions import instruction_set
-        except ImportError as error:
-            return None, (
-                f"not available, `tasks.instructions.instruction_set` could not be imported ({error}); "
-                "only the paper's counts are shown"
-            )
-        counts = {family: {split: len(instruction_set(family, split)) for split in SPLITS} for family in FAMILIES}
+        from tasks.instructions import instruction_set   # imported here: it builds the phrasings on first use
+
+        counts = {family: {split: len(instruction_set(family, split)) for split in SPLITS} for family in FAMILY_IDS}
         source = "`len(tasks.instructions.instruction_set(family, split))`"
     for family, by_split in counts.items():
         for split, n in by_split.items():
@@ -101,7 +96,7 @@ def table_one(counts: dict[str, dict[str, int]] | None, source: str) -> Table:
     header = ["Family"] + [SPLIT_TITLES[s] for s in SPLITS] + [f"paper: {SPLIT_TITLES[s]}" for s in SPLITS]
     rows = []
     totals: dict[str, int | None] = dict.fromkeys(SPLITS, 0)
-    for family in FAMILIES:
+    for family in FAMILY_IDS:
         ours = []
         for split in SPLITS:
             value = (counts or {}).get(family, {}).get(split)
@@ -110,19 +105,19 @@ def table_one(counts: dict[str, dict[str, int]] | None, source: str) -> Table:
         paper = [str(PAPER_TABLE_I[family][split]) for split in SPLITS]
         rows.append([FAMILY_TITLES[family]] + ours + paper)
     our_totals = [NO_VALUE if totals[s] is None else str(totals[s]) for s in SPLITS]
-    paper_totals = [str(sum(PAPER_TABLE_I[f][s] for f in FAMILIES)) for s in SPLITS]
+    paper_totals = [str(sum(PAPER_TABLE_I[f][s] for f in FAMILY_IDS)) for s in SPLITS]
     rows.append(["Total"] + our_totals + paper_totals)
     return Table(
         title="Table I: number of instructions per family and split",
         header=header,
         rows=rows,
         notes=[f"Our counts: {source}.", "Columns marked \"paper\" quote the paper's Table I."],
-        rule_before={len(FAMILIES)},
+        rule_before={len(FAMILY_IDS)},
     )
 
 
 def _runs_in_split(runs: list[Run], split: str) -> list[Run]:
-    return [run for run in runs if any(run.row(family, split) for family in FAMILIES)]
+    return [run for run in runs if any(run.row(family, split) for family in FAMILY_IDS)]
 
 
 def _policy_text(run: Run) -> str:
@@ -142,27 +137,33 @@ def rule_notes(runs: list[Run], key: str) -> list[str]:
     return [f"{text} ({', '.join(ids)})" for text, ids in texts.items()]
 
 
+def rule_threshold(runs: list[Run], key: str, field: str) -> float | None:
+    """A threshold of rule `key` as the summaries record it, when every run used the same value."""
+    values = {run.summary["rules"][key].get(field) for run in runs}
+    return values.pop() if len(values) == 1 else None
+
+
 def table_two(runs: list[Run]) -> list[Table]:
     """Success (headline rule), the paper's rule, IoU success, and error/failure tables, by split like the paper."""
     ident = ["Split", "Run", "Policy", "Demos", "Mode"]
     header_main = list(ident)
-    for family in FAMILIES:
+    for family in FAMILY_IDS:
         header_main += [FAMILY_TITLES[family], f"{FAMILY_TITLES[family]}, paper %"]
-    header_plain = ident + [FAMILY_TITLES[f] for f in FAMILIES]
+    header_plain = ident + [FAMILY_TITLES[f] for f in FAMILY_IDS]
 
     main_rows: list[list[str]] = []
     paper_rows: list[list[str]] = []
     iou_rows: list[list[str]] = []
     error_rows: list[list[str]] = []
     breaks: set[int] = set()
-    for split in ROW_SPLITS:
+    for split in EPISODE_SPLITS:
         split_runs = _runs_in_split(runs, split)
         if split_runs and main_rows:
             breaks.add(len(main_rows))
         for run in split_runs:
             lead = [SPLIT_TITLES[split], run.run_id, _policy_text(run), demos_text(run.demos), run.summary["mode"]]
             main, paper_rule, iou, error = list(lead), list(lead), list(lead), list(lead)
-            for family in FAMILIES:
+            for family in FAMILY_IDS:
                 row = run.row(family, split)
                 paper = paper_success(run.policy, run.demos, split, family)
                 if row is None:
@@ -183,6 +184,8 @@ def table_two(runs: list[Run]) -> list[Table]:
             error_rows.append(error)
 
     cells_note = "Cells: success rate (successes/episodes, Wilson 95% CI in %)."
+    iou_threshold = rule_threshold(runs, "iou", "iou")
+    iou_title = "mask IoU" + ("" if iou_threshold is None else f" > {iou_threshold:g}")
     privileged_note = (f"{PRIVILEGED_MARK} the policy read the true simulator state (the oracle, the probe policies): "
                        "a check of the benchmark, not a method.")
     main_notes = [
@@ -209,7 +212,7 @@ def table_two(runs: list[Run]) -> list[Table]:
                "oracle with millimetres of noise and passes policies that fold nothing or the wrong corner."],
               breaks, wide=True),
         Table(
-            "Table II-c: mask IoU > 0.9 against the oracle rollout (reported alongside)",
+            f"Table II-c: {iou_title} against the oracle rollout (reported alongside)",
             header_plain,
             iou_rows,
             [*(f"IoU rule {text}." for text in rule_notes(runs, "iou")),
