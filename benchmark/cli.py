@@ -105,6 +105,9 @@ def _parser() -> argparse.ArgumentParser:
     speed.add_argument("--modes", type=_csv, default=MODES, help="comma-separated (default: arm,picker)")
     speed.add_argument("--instances", type=int, default=2)
     speed.add_argument("--repeats", type=int, default=1)
+    speed.add_argument("--workers", type=_csv, default=None,
+                       help="instead: oracle episodes per minute with each of these worker counts, e.g. 1,2 "
+                            "(every family x --instances, first mode of --modes)")
     return parser
 
 
@@ -253,6 +256,14 @@ def _speed(args: argparse.Namespace) -> int:
     for name in ("instances", "repeats"):
         if getattr(args, name) < 1:
             raise UsageError(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if args.workers is not None:
+        if not all(w.isdigit() and int(w) >= 1 for w in args.workers):
+            raise UsageError(f"--workers takes worker counts >= 1, comma-separated, got {','.join(args.workers)}")
+        run_throughput = _lead_module("benchmark.speed", "run_throughput")
+        format_throughput = _lead_module("benchmark.speed", "format_throughput")
+        rows = run_throughput([int(w) for w in args.workers], list(args.families), args.modes[0], args.instances)
+        print(format_throughput(rows))
+        return 0
     run_speed = _lead_module("benchmark.speed", "run_speed")
     format_speed = _lead_module("benchmark.speed", "format_speed")
     print(format_speed(run_speed(list(args.families), list(args.modes), args.instances, args.repeats)))

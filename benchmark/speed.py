@@ -55,3 +55,54 @@ def format_speed(rows: list[dict]) -> str:
             if ratios:
                 lines.append(f"{mode}: garment action time relative to the towel corner fold: {ratios}")
     return "\n".join(lines)
+
+
+def _oracle_episode(spec) -> float:
+    """One oracle episode from reset to the last move, in a worker; returns its wall-clock seconds."""
+    from tasks.env import oracle_rollout
+
+    started = time.perf_counter()
+    _, failure = oracle_rollout(spec)
+    if failure is not None:
+        raise RuntimeError(f"oracle episode {spec} failed: {failure}")
+    return time.perf_counter() - started
+
+
+def run_throughput(workers=(1, 2), families=FAMILY_IDS, mode: str = "arm", instances: int = 4) -> list[dict]:
+    """Oracle episodes per minute (what demonstration collection runs) with each worker count, over the
+    same episodes (every family x `instances`, seen split), worker start-up included.
+
+    Worker counts are measured one after the other in this call, so their ratio is the scaling on this
+    machine at this moment.
+    """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from benchmark.run.executors import _pin_threads
+    from tasks.env import TaskSpec
+
+    specs = [TaskSpec(family, instance, "seen", mode) for family in families for instance in range(instances)]
+    rows = []
+    for count in workers:
+        started = time.perf_counter()
+        with ProcessPoolExecutor(count, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_pin_threads) as pool:
+            episode_s = list(pool.map(_oracle_episode, specs))
+        wall = time.perf_counter() - started
+        rows.append({"workers": count, "mode": mode, "episodes": len(specs), "wall_s": wall,
+                     "episodes_per_min": 60.0 * len(specs) / wall, "median_episode_s": statistics.median(episode_s)})
+    return rows
+
+
+def format_throughput(rows: list[dict]) -> str:
+    lines = [f"{'workers':>8}{'mode':>7}{'episodes':>10}{'wall s':>9}{'episodes/min':>14}{'episode s (median)':>20}"]
+    for row in rows:
+        lines.append(f"{row['workers']:>8}{row['mode']:>7}{row['episodes']:>10}{row['wall_s']:>9.1f}"
+                     f"{row['episodes_per_min']:>14.1f}{row['median_episode_s']:>20.2f}")
+    base = next((row for row in rows if row["workers"] == 1), None)
+    if base:
+        for row in rows:
+            if row is not base:
+                lines.append(f"{row['workers']} workers: {row['episodes_per_min'] / base['episodes_per_min']:.2f}x "
+                             f"the throughput of one")
+    return "\n".join(lines)

@@ -121,6 +121,12 @@ def _quat_mul(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
     return out
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b for 3-vectors, as np.cross computes it; np.cross's generality cost 45 us a call, 7 % of an
+    arm-mode fold (the IK calls it three times per iteration)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def _build_arm_mjcf(angle_unit: str, name: str = _ARM_MODEL) -> mjcf.RootElement:
     """Returns rail + arm + hand as one MJCF model (root named `name`), adapted as described above.
 
@@ -292,9 +298,9 @@ class KinovaArm:
         jacr = np.zeros((3, m.nv))
         mujoco.mj_jacBody(m, d, jacp, jacr, self._ik_grip)
         helper = np.array([1.0, 0.0, 0.0]) if abs(z_axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        u = np.cross(z_axis, helper)
+        u = _cross(z_axis, helper)
         u /= np.linalg.norm(u)
-        basis = np.vstack([u, np.cross(z_axis, u)])
+        basis = np.vstack([u, _cross(z_axis, u)])
         return jacp, _IK_TILT_WEIGHT * (basis @ jacr), basis
 
     def _solve(self, target: np.ndarray, seed: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -311,7 +317,7 @@ class KinovaArm:
             jacp, jact, basis = self._jacobians(z_axis)
             jac = np.vstack([jacp, jact])[:, 1:]  # arm joints only; the rail is set by _rail_setpoint
             # np.cross(z, z_down) is the rotation vector turning z onto z_down (magnitude sin(tilt)).
-            err = np.concatenate([e_pos, _IK_TILT_WEIGHT * (basis @ np.cross(z_axis, _Z_DOWN))])
+            err = np.concatenate([e_pos, _IK_TILT_WEIGHT * (basis @ _cross(z_axis, _Z_DOWN))])
             dq = jac.T @ np.linalg.solve(jac @ jac.T + _IK_DAMPING**2 * np.eye(5), err)
             step = float(np.max(np.abs(dq)))
             if step > _IK_MAX_STEP:
