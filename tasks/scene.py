@@ -2,7 +2,7 @@
 
 Composed with dm_control's `mjcf`: what does not depend on the cloth once per process, the whole scene compiled
 once per episode. Cloth settings are the ones measured to
-work on MuJoCo 4 (docs/reference.md §6): discrete integrator, CG solver, 5 ms steps, a light cloth with
+work on MuJoCo 4 (docs/reference.md §6): discrete integrator, CG solver, 6.25 ms steps, a light cloth with
 self-collision, a plane (not a box) for the table.
 """
 from __future__ import annotations
@@ -41,10 +41,13 @@ class SceneConfig:
     image_size: int = 224
     camera_height_m: float = 0.80
     camera_fovy_deg: float = 48.0
+    # 6.25 ms: a fifth less time than 5 ms, towel folds within 0.2-0.7 mm of 5 ms's, every physics and
+    # validity test green. 7.5 ms let 6 % of a trouser leg end under the other leg and a trouser fold stand
+    # 7 cm high; 10 ms breaks the half fold (docs/reference.md §6).
     timestep_s: float = 0.00625
-    solver_iterations: int = 30
+    solver_iterations: int = 30      # 50 cost 15 % more in stacks (CG stops at the limit there), same folds
     solver_tolerance: float = 1e-5   # MuJoCo's 1e-8 costs 20 % more time with the same folds
-    island_discovery: bool = False    # the cloth is one island: finding it each step buys nothing
+    island_discovery: bool = False   # the cloth is one island: finding it each step buys nothing
     table_friction: float = 1.0      # MuJoCo takes the larger of two geoms' coefficients: cloth on table
     material: ClothMaterial = field(default_factory=ClothMaterial)
 
