@@ -1,5 +1,6 @@
-"""No test may skip silently: a skipped test prints its reason (``-rs`` in pyproject's addopts), and the
-session fails when a test skipped that LANGFOLD_ALLOW_SKIPS does not allow.
+"""No test may skip silently: a skipped test prints its reason (``-rfEs`` in pyproject's addopts, which
+lists failures and errors too), and the session fails when a test skipped that LANGFOLD_ALLOW_SKIPS does
+not allow.
 
 LANGFOLD_ALLOW_SKIPS is a comma-separated list of substrings of test ids (``test_ray``), or ``*`` for any
 skip (a machine without the optional extras). CI (.ci/run, tox) installs every extra and sets none, so a

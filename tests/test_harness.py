@@ -202,21 +202,26 @@ def test_rerun_recomputes_nothing(oracle_run: Path, capsys) -> None:
 
 
 @pytest.mark.slow
+def _wait_for_a_row(run_dir: Path, table: str, process: subprocess.Popen, timeout_s: float = 120) -> None:
+    """Returns once the run folder's store has a row in `table`, the process ended, or the time is up."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and process.poll() is None:
+        try:
+            with sqlite3.connect(run_dir / STORE_FILENAME, timeout=1) as db:
+                if db.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0] >= 1:
+                    return
+        except sqlite3.OperationalError:   # the file or table does not exist yet
+            pass
+        time.sleep(0.05)
+
+
 def test_sigkill_then_resume_gives_every_episode_once(random_run: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
     command = [sys.executable, "-m", "benchmark.cli", "run", "--policy", "random", *SMALL, "--instances", "2",
                "--workers", "1", "--quiet", "--out", str(out)]
     process = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and process.poll() is None:
-            try:
-                with sqlite3.connect(out / STORE_FILENAME, timeout=1) as db:
-                    if db.execute("SELECT COUNT(*) FROM episodes").fetchone()[0] >= 1:
-                        break
-            except sqlite3.OperationalError:   # the file or table does not exist yet
-                pass
-            time.sleep(0.1)
+        _wait_for_a_row(out, "episodes", process)
         assert process.poll() is None, f"the run ended before it could be killed: {process.stderr.read()!r}"
         process.send_signal(signal.SIGKILL)
         process.wait(timeout=30)
@@ -436,15 +441,7 @@ def test_two_runs_on_one_folder_share_the_work(random_run: Path, tmp_path: Path)
                "--workers", "1", "--quiet", "--out", str(out)]
     first = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and first.poll() is None:
-            try:
-                with sqlite3.connect(out / STORE_FILENAME, timeout=1) as db:
-                    if db.execute("SELECT COUNT(*) FROM claims").fetchone()[0] >= 1:
-                        break
-            except sqlite3.OperationalError:   # the file or table does not exist yet
-                pass
-            time.sleep(0.05)
+        _wait_for_a_row(out, "claims", first)
         second = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=300)
         first_out, first_err = first.communicate(timeout=300)
     finally:
