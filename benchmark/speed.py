@@ -78,7 +78,7 @@ def run_throughput(workers=(1, 2), families=FAMILY_IDS, mode: str = "arm", insta
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    from benchmark.run.executors import _pin_threads
+    from benchmark.run.executors import pin_threads
     from tasks.env import TaskSpec
 
     specs = [TaskSpec(family, instance, "seen", mode) for family in families for instance in range(instances)]
@@ -86,7 +86,7 @@ def run_throughput(workers=(1, 2), families=FAMILY_IDS, mode: str = "arm", insta
     for count in workers:
         started = time.perf_counter()
         with ProcessPoolExecutor(count, mp_context=multiprocessing.get_context("spawn"),
-                                 initializer=_pin_threads) as pool:
+                                 initializer=pin_threads) as pool:
             episode_s = list(pool.map(_oracle_episode, specs))
         wall = time.perf_counter() - started
         rows.append({"workers": count, "mode": mode, "episodes": len(specs), "wall_s": wall,

@@ -23,7 +23,7 @@ from tasks.cloth import ClothMesh, make_cloth
 from tasks.families import Move, SubTask, check_split, get_family, policy_acts
 from tasks.metrics import mean_particle_error
 from tasks.primitive import (Action, InvalidActionError, PickPlace, PrimitiveConfig, PrimitiveReport, TwoHanded,
-                             UnstableSimulationError, check_stable, execute)
+                             UnstableSimulationError, check_stable, execute, steps_for)
 from tasks.names import CUSTOM_SPLIT, FAMILY_IDS, MODES, SPLITS, STREAMS as STREAM_NAMES
 from tasks.scene import Scene, SceneConfig
 from tasks.specs import Observation, action_spec, observation_spec, to_action
@@ -152,7 +152,8 @@ class FoldingEnv(dm_env.Environment):
     def __init__(self, spec: TaskSpec, scene_config: SceneConfig = SceneConfig(),
                  primitive_config: PrimitiveConfig = PrimitiveConfig(),
                  custom_instructions: tuple[instruction_sets.Instruction, ...] | None = None,
-                 reference_states: list[np.ndarray] | None = None, plan: Sequence[PlannedStep] | None = None):
+                 reference_states: list[np.ndarray] | None = None, plan: Sequence[PlannedStep] | None = None,
+                 render_observations: bool = True):
         self.spec = spec
         self.family = get_family(spec.family)
         self.scene_config = scene_config
@@ -160,9 +161,10 @@ class FoldingEnv(dm_env.Environment):
         # `plan`: the episode's plan_episode(spec, custom_instructions), when the caller has made it already.
         self.plan = plan_episode(spec, custom_instructions) if plan is None else list(plan)
         self.cloth, self.rotation_deg, self.shift_m = draw_cloth(spec)
-        self._edges = self.cloth.edges()
-        self._rest_lengths = self.cloth.rest_lengths()
         self.reference_states = reference_states
+        # False: timesteps carry no observation (None), for rollouts that read only the cloth state, such as
+        # the oracle's reference rollout; rendering is 5-10 % of such a rollout.
+        self.render_observations = render_observations
         self.scene: Scene | None = None
         self.history: list[StepRecord] = []
         self.failure: str | None = None
@@ -176,15 +178,15 @@ class FoldingEnv(dm_env.Environment):
         self.scene = Scene(self.cloth.vertices, self.cloth.triangles, self.spec.mode, self.scene_config)
         self.history, self.failure, self._step = [], None, 0
         warnings_before = [w.number for w in self.scene.data.warning]
-        for _ in range(int(round(SETTLE_AT_RESET_S / self.scene.model.opt.timestep))):
+        for _ in range(steps_for(SETTLE_AT_RESET_S, self.scene.model.opt.timestep)):
             mujoco.mj_step(self.scene.model, self.scene.data)
         mujoco.mj_forward(self.scene.model, self.scene.data)   # see tasks.primitive.execute
         try:
             check_stable(self.scene.data, warnings_before)
         except UnstableSimulationError as error:
             self.failure = str(error)
-            return dm_env.TimeStep(dm_env.StepType.LAST, 0.0, 0.0, self.observation())
-        return dm_env.restart(self.observation())
+            return dm_env.TimeStep(dm_env.StepType.LAST, 0.0, 0.0, self._timestep_observation())
+        return dm_env.restart(self._timestep_observation())
 
     def step(self, action) -> dm_env.TimeStep:
         """Executes one move: `action` is a PickPlace, a TwoHanded or arrays matching action_spec()
@@ -196,18 +198,18 @@ class FoldingEnv(dm_env.Environment):
         action = to_action(action)
         planned = self.plan[self._step]
         try:
-            report = execute(self.scene, action, self._rest_lengths, self._edges, self.primitive_config,
+            report = execute(self.scene, action, self.primitive_config,
                              self.on_sim_step)
         except UnstableSimulationError as error:
             self.failure = str(error)
-            return dm_env.termination(0.0, self.observation())
+            return dm_env.termination(0.0, self._timestep_observation())
         self.history.append(StepRecord(self._step, planned.subtask.id, planned.actor, planned.instruction,
                                        action.validated(), report))
         self._step += 1
         reward = self._reward()
         if self._step == len(self.plan):
-            return dm_env.termination(reward, self.observation())
-        return dm_env.transition(reward, self.observation())
+            return dm_env.termination(reward, self._timestep_observation())
+        return dm_env.transition(reward, self._timestep_observation())
 
     def observation_spec(self) -> Observation:
         return observation_spec(self.scene_config.image_size)
@@ -296,13 +298,16 @@ class FoldingEnv(dm_env.Environment):
         self.restore_state(state)
         failure = None
         try:
-            execute(self.scene, self.action_for_moves(moves), self._rest_lengths, self._edges, self.primitive_config)
+            execute(self.scene, self.action_for_moves(moves), self.primitive_config)
             positions = self.cloth_positions()
         except (UnstableSimulationError, InvalidActionError) as error:
             positions, failure = None, str(error)
         finally:
             self.restore_state(current)
         return positions, failure
+
+    def _timestep_observation(self) -> Observation | None:
+        return self.observation() if self.render_observations else None
 
     def observation(self) -> Observation:
         scene = self.scene
@@ -323,7 +328,7 @@ def oracle_rollout(spec: TaskSpec, custom_instructions: tuple[instruction_sets.I
                    **env_kwargs) -> tuple[list[np.ndarray], str | None]:
     """The oracle's own rollout from the instance's initial state: cloth states after every move of the
     episode's plan (which, for a custom instruction file, depends on the file's sub-tasks)."""
-    env = FoldingEnv(spec, custom_instructions=custom_instructions, **env_kwargs)
+    env = FoldingEnv(spec, custom_instructions=custom_instructions, render_observations=False, **env_kwargs)
     timestep = env.reset()
     states = []
     try:

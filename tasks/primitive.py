@@ -13,7 +13,6 @@ from typing import Callable
 
 import numpy as np
 
-from tasks.metrics import edge_strain
 from tasks.scene import MAX_ACTION_HEIGHT_M, WORKSPACE_HALF_M, Scene
 
 
@@ -145,8 +144,7 @@ class _Carry:
     velocity: np.ndarray | None = None
 
 
-def execute(scene: Scene, action: Action, rest_lengths: np.ndarray, edges: np.ndarray,
-            config: PrimitiveConfig = PrimitiveConfig(),
+def execute(scene: Scene, action: Action, config: PrimitiveConfig = PrimitiveConfig(),
             on_step: Callable[[int], None] | None = None) -> PrimitiveReport:
     """Runs one pick-and-place (or two at once) on the scene; raises UnstableSimulationError on a
     simulator warning and InvalidActionError, before anything moves, for an action it cannot carry out.
@@ -208,11 +206,10 @@ def execute(scene: Scene, action: Action, rest_lengths: np.ndarray, edges: np.nd
         sim_steps += 1
         if on_step is not None:
             on_step(sim_steps)
-        strain = edge_strain(data.xpos[scene.vertex_body_ids], edges, rest_lengths)
-        max_strain = max(max_strain, float(strain.max()))
+        max_strain = max(max_strain, scene.max_edge_strain())
         check_stable(data, warnings_before)
     dt = model.opt.timestep
-    for _ in range(_steps(config.hold_s, dt)):
+    for _ in range(steps_for(config.hold_s, dt)):
         for c in carries:
             _move_gripper(scene, c.hand, c.end, np.zeros(3))
         mujoco.mj_step(model, data)
@@ -222,7 +219,7 @@ def execute(scene: Scene, action: Action, rest_lengths: np.ndarray, edges: np.nd
 
     settle_steps, quiet = 0, 0
     dof = model.body_dofadr[scene.vertex_body_ids][:, None] + np.arange(3)
-    max_settle, quiet_needed = _steps(config.max_settle_s, dt), _steps(config.settle_quiet_s, dt)
+    max_settle, quiet_needed = steps_for(config.max_settle_s, dt), steps_for(config.settle_quiet_s, dt)
     while settle_steps < max_settle and quiet < quiet_needed:
         for c in carries:
             if c.hand.arm is not None:
@@ -246,7 +243,7 @@ def execute(scene: Scene, action: Action, rest_lengths: np.ndarray, edges: np.nd
                            max_strain, tuple(c.vertex for c in carries))
 
 
-def _steps(duration_s: float, timestep_s: float) -> int:
+def steps_for(duration_s: float, timestep_s: float) -> int:
     """Whole physics steps covering a duration (at least one), so durations mean the same at any timestep."""
     return max(1, int(round(duration_s / timestep_s)))
 

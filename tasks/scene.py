@@ -15,6 +15,7 @@ import numpy as np
 
 from tasks.camera import CameraInfo
 from tasks.names import MODES  # re-exported: the names live in tasks/names.py
+from tasks.render import Renderer
 
 ROBOT_GEOM_GROUP = 3        # hidden in observations: the policy sees cloth and table only
 WORKSPACE_HALF_M = 0.36     # actions must stay within |x|, |y| <= this (the camera's view of the table)
@@ -177,6 +178,8 @@ class Scene:
         self.flex_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_FLEX, "cloth")
         start, count = m.flex_vertadr[self.flex_id], m.flex_vertnum[self.flex_id]
         self.vertex_body_ids = m.flex_vertbodyid[start:start + count].copy()
+        edge_start, edge_count = m.flex_edgeadr[self.flex_id], m.flex_edgenum[self.flex_id]
+        self._edge_slice = slice(edge_start, edge_start + edge_count)
         self.hands = [Hand(body, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body),
                            np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, f"grasp_{hand}_{slot}")
                                      for slot in range(GRASP_SLOTS)]),
@@ -187,7 +190,7 @@ class Scene:
         self.grasp_eq_ids = np.concatenate([hand.eq_ids for hand in self.hands])
         self.grasp_eq_id = int(self.hands[0].eq_ids[0])     # hand 0's first slot: the vertex it picked
         self.table_depth = config.camera_height_m
-        self._renderers: dict[tuple[int, int], object] = {}
+        self._renderers: dict[tuple[int, int], Renderer] = {}
         for arm in self.arms:
             arm.bind(m, self.data)
             arm.home(self.data)
@@ -198,35 +201,34 @@ class Scene:
         """Ground-truth vertex positions (N, 3), metres; for the oracle and the metrics only."""
         return self.data.xpos[self.vertex_body_ids].copy()
 
+    def max_edge_strain(self) -> float:
+        """Largest relative stretch |l / l0 - 1| over the cloth's edges, from the edge lengths MuJoCo keeps
+        (as current as `cloth_positions`); the same as tasks.metrics.edge_strain on them, at a tenth of the
+        cost, which matters because the primitive asks after every physics step."""
+        edges = self._edge_slice
+        return float(np.abs(self.data.flexedge_length[edges] / self.model.flexedge_length0[edges] - 1.0).max())
+
     # -- rendering -----------------------------------------------------------------------------------
-    def _renderer_for(self, width: int, height: int):
+    def _renderer_for(self, width: int, height: int) -> Renderer:
         # One renderer per image size: depth observations and RGB pictures alternate while recording.
-        import mujoco
         if (width, height) not in self._renderers:
-            self._renderers[(width, height)] = mujoco.Renderer(self.model, height, width)
+            self._renderers[(width, height)] = Renderer(self.model, width, height)
         return self._renderers[(width, height)]
 
     def render_depth(self) -> np.ndarray:
         """Top-down depth image (H, W) float32, metres along the optical axis; the robot is not drawn."""
         import mujoco
         size = self.config.image_size
-        renderer = self._renderer_for(size, size)
         option = mujoco.MjvOption()
         option.geomgroup[ROBOT_GEOM_GROUP] = 0
-        renderer.enable_depth_rendering()
-        renderer.update_scene(self.data, camera="top", scene_option=option)
-        depth = renderer.render().astype(np.float32)
-        renderer.disable_depth_rendering()
-        return depth
+        return self._renderer_for(size, size).depth(self.data, "top", option)
 
     def render_rgb(self, camera: str = "side", size: int = 320) -> np.ndarray:
         """An RGB picture for people (robot drawn), uint8 (H, W, 3)."""
         import mujoco
-        renderer = self._renderer_for(size, size)
         option = mujoco.MjvOption()
         option.geomgroup[ROBOT_GEOM_GROUP] = 1   # MuJoCo hides groups 3-5 by default
-        renderer.update_scene(self.data, camera=camera, scene_option=option)
-        return renderer.render().copy()
+        return self._renderer_for(size, size).rgb(self.data, camera, option)
 
     def close(self) -> None:
         for renderer in self._renderers.values():

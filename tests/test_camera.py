@@ -48,3 +48,29 @@ def test_visible_point_cloud_is_the_cloth_surface(observation_and_cloth):
     lo, hi = vertices[:, :2].min(axis=0) - 0.01, vertices[:, :2].max(axis=0) + 0.01
     assert np.all((points[:, :2] >= lo) & (points[:, :2] <= hi))
     assert observation.depth.dtype == np.float32 and observation.depth.shape == (224, 224)
+
+
+@pytest.mark.parametrize("mode", ["arm", "picker"])
+def test_images_are_mujoco_renderer_s_bit_for_bit(mode):
+    # tasks.render shares one GL context per process; what it draws must not change because of that.
+    import mujoco
+
+    from tasks.scene import ROBOT_GEOM_GROUP
+
+    env = FoldingEnv(TaskSpec("corner", 0, "seen", mode))
+    env.reset()
+    env.step(env.oracle_action())
+    scene = env.scene
+    try:
+        for camera, size, depth, robot in (("top", 224, True, 0), ("side", 320, False, 1)):
+            option = mujoco.MjvOption()
+            option.geomgroup[ROBOT_GEOM_GROUP] = robot
+            with mujoco.Renderer(scene.model, size, size) as reference:
+                if depth:
+                    reference.enable_depth_rendering()
+                reference.update_scene(scene.data, camera=camera, scene_option=option)
+                expected = reference.render()
+            ours = scene.render_depth() if depth else scene.render_rgb(camera, size)
+            assert ours.dtype == expected.dtype and np.array_equal(ours, expected), camera
+    finally:
+        env.close()

@@ -54,7 +54,7 @@ class WorkerDied(Exception):
 _WORKER: dict[str, Any] = {}
 
 
-def _pin_threads() -> None:
+def pin_threads() -> None:
     """One intra-op thread per worker: parallelism comes from the workers, and a fixed thread count keeps
     float reductions (hence results) identical whatever the number of workers."""
     for variable in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
@@ -68,7 +68,7 @@ PolicyOptions = tuple[tuple[str, str], ...]   # --policy-arg KEY=VALUE pairs, ha
 
 def _init_worker(policy_name: str, checkpoint: str | None, custom: tuple[Instruction, ...] | None,
                  options: PolicyOptions = ()) -> None:
-    _pin_threads()
+    pin_threads()
     _WORKER.clear()
     _WORKER["key"] = (policy_name, checkpoint, custom, options)
     _WORKER["custom"] = custom
@@ -124,7 +124,7 @@ class InProcessExecutor:
     capacity = 1
 
     def __init__(self, policy: Any, custom: tuple[Instruction, ...] | None):
-        _pin_threads()
+        pin_threads()
         self._policy, self._custom, self._queue = policy, custom, deque()
 
     def submit(self, task: Task) -> None:
