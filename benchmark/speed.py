@@ -58,13 +58,20 @@ def format_speed(rows: list[dict]) -> str:
 
 
 def _oracle_episode(spec) -> float:
-    """One oracle episode from reset to the last move, in a worker; returns its wall-clock seconds."""
-    from tasks.env import oracle_rollout
+    """One oracle episode from reset to the last move, with an observation after every move as a
+    demonstration records them, in a worker; returns its wall-clock seconds."""
+    from tasks.env import FoldingEnv
 
     started = time.perf_counter()
-    _, failure = oracle_rollout(spec)
-    if failure is not None:
-        raise RuntimeError(f"oracle episode {spec} failed: {failure}")
+    env = FoldingEnv(spec)
+    try:
+        timestep = env.reset()
+        while not timestep.last():
+            timestep = env.step(env.oracle_action())
+        if env.failure is not None:
+            raise RuntimeError(f"oracle episode {spec} failed: {env.failure}")
+    finally:
+        env.close()
     return time.perf_counter() - started
 
 
