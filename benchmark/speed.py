@@ -58,13 +58,20 @@ def format_speed(rows: list[dict]) -> str:
 
 
 def _oracle_episode(spec) -> float:
-    """One oracle episode from reset to the last move, in a worker; returns its wall-clock seconds."""
-    from tasks.env import oracle_rollout
+    """One oracle episode from reset to the last move, with an observation after every move as a
+    demonstration records them, in a worker; returns its wall-clock seconds."""
+    from tasks.env import FoldingEnv
 
     started = time.perf_counter()
-    _, failure = oracle_rollout(spec)
-    if failure is not None:
-        raise RuntimeError(f"oracle episode {spec} failed: {failure}")
+    env = FoldingEnv(spec)
+    try:
+        timestep = env.reset()
+        while not timestep.last():
+            timestep = env.step(env.oracle_action())
+        if env.failure is not None:
+            raise RuntimeError(f"oracle episode {spec} failed: {env.failure}")
+    finally:
+        env.close()
     return time.perf_counter() - started
 
 
@@ -78,7 +85,7 @@ def run_throughput(workers=(1, 2), families=FAMILY_IDS, mode: str = "arm", insta
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    from benchmark.run.executors import _pin_threads
+    from benchmark.run.executors import pin_threads
     from tasks.env import TaskSpec
 
     specs = [TaskSpec(family, instance, "seen", mode) for family in families for instance in range(instances)]
@@ -86,7 +93,7 @@ def run_throughput(workers=(1, 2), families=FAMILY_IDS, mode: str = "arm", insta
     for count in workers:
         started = time.perf_counter()
         with ProcessPoolExecutor(count, mp_context=multiprocessing.get_context("spawn"),
-                                 initializer=_pin_threads) as pool:
+                                 initializer=pin_threads) as pool:
             episode_s = list(pool.map(_oracle_episode, specs))
         wall = time.perf_counter() - started
         rows.append({"workers": count, "mode": mode, "episodes": len(specs), "wall_s": wall,
