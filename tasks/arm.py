@@ -113,6 +113,7 @@ _IK_DAMPING = 1e-2  # DLS damping (m): bounds the step near singularities
 _IK_MAX_STEP = 0.4  # rad: largest joint change per iteration; long DLS steps far from the goal overshoot
 _IK_TILT_WEIGHT = 0.3  # m/rad: tilt error counts less than position error
 _Z_DOWN = np.array([0.0, 0.0, -1.0])
+_DLS_REGULARISER = _IK_DAMPING**2 * np.eye(5)   # added to J J^T of the five arm joints' task rows
 
 
 def _quat_mul(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
@@ -315,10 +316,10 @@ class KinovaArm:
             if pos_err < _IK_TOL and tilt < _IK_TILT_TOL:
                 break
             jacp, jact, basis = self._jacobians(z_axis)
-            jac = np.vstack([jacp, jact])[:, 1:]  # arm joints only; the rail is set by _rail_setpoint
+            jac = np.concatenate([jacp, jact])[:, 1:]  # arm joints only; the rail is set by _rail_setpoint
             # np.cross(z, z_down) is the rotation vector turning z onto z_down (magnitude sin(tilt)).
             err = np.concatenate([e_pos, _IK_TILT_WEIGHT * (basis @ _cross(z_axis, _Z_DOWN))])
-            dq = jac.T @ np.linalg.solve(jac @ jac.T + _IK_DAMPING**2 * np.eye(5), err)
+            dq = jac.T @ np.linalg.solve(jac @ jac.T + _DLS_REGULARISER, err)
             step = float(np.max(np.abs(dq)))
             if step > _IK_MAX_STEP:
                 dq *= _IK_MAX_STEP / step
@@ -402,15 +403,20 @@ class KinovaArm:
         velocity = np.asarray(target_vel, dtype=float).reshape(3)
         q_des = self._ik(target, data.qpos[qadr].copy())
         self._seed = q_des
+        if not velocity.any():
+            # Holding still: the feed-forward below is exactly zero, so skip its Jacobian (a quarter of
+            # an arm-mode fold's steps are holds and settles).
+            data.ctrl[act] = q_des
+            return
 
         _, rail_rate = self._rail_setpoint(target)
         rail_vel = rail_rate * float(velocity @ self._facing)
         _, z_axis = self._forward(q_des)
         jacp, jact, _ = self._jacobians(z_axis)
         # Grip velocity = jacp[:, 0] * rail_vel + jacp[:, 1:] @ qdot_arm; keep the tilt rate at zero.
-        jac = np.vstack([jacp, jact])[:, 1:]
+        jac = np.concatenate([jacp, jact])[:, 1:]
         rhs = np.concatenate([velocity - jacp[:, 0] * rail_vel, np.zeros(2)])
-        qdot_arm = jac.T @ np.linalg.solve(jac @ jac.T + _IK_DAMPING**2 * np.eye(5), rhs)
+        qdot_arm = jac.T @ np.linalg.solve(jac @ jac.T + _DLS_REGULARISER, rhs)
         qdot_des = np.concatenate([[rail_vel], qdot_arm])
         data.ctrl[act] = q_des + (self._kv / self._kp) * qdot_des
 
