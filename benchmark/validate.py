@@ -90,8 +90,6 @@ def validate(options: ValidateOptions, stdout: TextIO) -> tuple[bool, list[Path]
                      f"{time.perf_counter() - tic:.0f} s) in {folder}\n")
         results.append((probe, result.summary, folder))
     elapsed = time.perf_counter() - started
-    if options.tables_only:   # the time the probe runs took, not this command's
-        elapsed = sum(summary["throughput"]["wall_s"] for _, summary, _ in results)
     tables, all_met = validity_tables(results, options, elapsed)
     out = Path(options.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -126,8 +124,9 @@ def validity_tables(results: list[tuple[Probe, dict, Path]], options: ValidateOp
         f"Paper's rule `{rules.get('paper', {}).get('name', '?')}`: {rules.get('paper', {}).get('text', '?')}.",
         "Cells: success rate (successes/episodes, Wilson 95% CI in %). Probes are checks of the benchmark "
         "(policies/probes.py), not methods; all but noop read the true simulator state.",
-        f"Mode {options.mode}; simulation time of the probe runs {wall / 60:.1f} min (sum of their invocations), "
-        f"this command {elapsed_s / 60:.1f} min.",
+        f"Mode {options.mode}; simulation time of the probe runs {wall / 60:.1f} min (sum of their invocations); "
+        + ("this command rebuilt the tables from the finished runs." if options.tables_only
+           else f"this command {elapsed_s / 60:.1f} min."),
         "Probe runs produced by: " + ", ".join(f"`{command}`" for command in commands) + ".",
         "Runs: " + "; ".join(f"{probe.label} -> `{folder}` (config {summary['config_hash'][:8]})"
                              for probe, summary, folder in results) + ".",

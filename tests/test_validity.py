@@ -176,6 +176,25 @@ def test_bench_run_refuses_a_bad_policy_arg(capsys, tmp_path):
     assert code == 2 and "KEY=VALUE" in capsys.readouterr().err
 
 
+@pytest.mark.slow
+def test_bench_validate_writes_its_table_and_rebuilds_it_without_simulating(tmp_path, capsys):
+    common = ["validate", "--families", "corner", "--splits", "seen", "--instances", "1", "--mode", "picker",
+              "--workers", "1", "--runs-root", str(tmp_path / "runs")]
+    main([*common, "--out", str(tmp_path / "first")])
+    first = (tmp_path / "first" / "validity.md").read_text(encoding="utf-8")
+    for probe in ("noisy-oracle sigma_mm=1.5", "noisy-oracle sigma_mm=3", "noop", "skip", "mirror", "offset offset_mm=30"):
+        assert f"| {probe} |" in first
+    assert "this command " in first and " min." in first
+    capsys.readouterr()
+    main([*common, "--out", str(tmp_path / "again"), "--tables-only"])
+    assert "computed now" not in capsys.readouterr().out   # nothing was simulated
+    again = (tmp_path / "again" / "validity.md").read_text(encoding="utf-8")
+    assert "this command rebuilt the tables from the finished runs." in again
+    # The cells are the same numbers, read back from the runs.
+    cells = lambda text: [line for line in text.splitlines() if line.startswith("| ") and "corner" in line]
+    assert cells(again) == cells(first)
+
+
 def test_a_move_that_displaces_nothing_is_judged_on_the_whole_cloth():
     before, _ = _states()
     touch_up = before + [0.004, 0.0, 0.0]          # the oracle's move shifts everything by 4 mm only
