@@ -60,18 +60,12 @@ def format_speed(rows: list[dict]) -> str:
 def _oracle_episode(spec) -> float:
     """One oracle episode from reset to the last move, with an observation after every move as a
     demonstration records them, in a worker; returns its wall-clock seconds."""
-    from tasks.env import FoldingEnv
+    from tasks.env import oracle_rollout
 
     started = time.perf_counter()
-    env = FoldingEnv(spec)
-    try:
-        timestep = env.reset()
-        while not timestep.last():
-            timestep = env.step(env.oracle_action())
-        if env.failure is not None:
-            raise RuntimeError(f"oracle episode {spec} failed: {env.failure}")
-    finally:
-        env.close()
+    _, failure = oracle_rollout(spec, render_observations=True)
+    if failure is not None:
+        raise RuntimeError(f"oracle episode {spec} failed: {failure}")
     return time.perf_counter() - started
 
 

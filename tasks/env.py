@@ -163,7 +163,7 @@ class FoldingEnv(dm_env.Environment):
         self.cloth, self.rotation_deg, self.shift_m = draw_cloth(spec)
         self.reference_states = reference_states
         # False: timesteps carry no observation (None), for rollouts that read only the cloth state, such as
-        # the oracle's reference rollout; rendering is 5-10 % of such a rollout.
+        # the oracle's reference rollout, which never needs its images.
         self.render_observations = render_observations
         self.scene: Scene | None = None
         self.history: list[StepRecord] = []
@@ -325,10 +325,12 @@ class FoldingEnv(dm_env.Environment):
 
 
 def oracle_rollout(spec: TaskSpec, custom_instructions: tuple[instruction_sets.Instruction, ...] | None = None,
-                   **env_kwargs) -> tuple[list[np.ndarray], str | None]:
+                   render_observations: bool = False, **env_kwargs) -> tuple[list[np.ndarray], str | None]:
     """The oracle's own rollout from the instance's initial state: cloth states after every move of the
-    episode's plan (which, for a custom instruction file, depends on the file's sub-tasks)."""
-    env = FoldingEnv(spec, custom_instructions=custom_instructions, render_observations=False, **env_kwargs)
+    episode's plan (which, for a custom instruction file, depends on the file's sub-tasks). Images are
+    rendered only on request (`render_observations`: what a demonstration costs)."""
+    env = FoldingEnv(spec, custom_instructions=custom_instructions, render_observations=render_observations,
+                     **env_kwargs)
     timestep = env.reset()
     states = []
     try:

@@ -201,7 +201,6 @@ def test_rerun_recomputes_nothing(oracle_run: Path, capsys) -> None:
         assert db.execute("SELECT SUM(episodes) FROM invocations").fetchone()[0] == 1
 
 
-@pytest.mark.slow
 def _wait_for_a_row(run_dir: Path, table: str, process: subprocess.Popen, timeout_s: float = 120) -> None:
     """Returns once the run folder's store has a row in `table`, the process ended, or the time is up."""
     deadline = time.monotonic() + timeout_s
@@ -215,6 +214,7 @@ def _wait_for_a_row(run_dir: Path, table: str, process: subprocess.Popen, timeou
         time.sleep(0.05)
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_gives_every_episode_once(random_run: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
     command = [sys.executable, "-m", "benchmark.cli", "run", "--policy", "random", *SMALL, "--instances", "2",
