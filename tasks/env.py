@@ -23,13 +23,13 @@ from tasks.cloth import ClothMesh, make_cloth
 from tasks.families import Move, SubTask, check_split, get_family, policy_acts
 from tasks.metrics import mean_particle_error
 from tasks.primitive import (Action, InvalidActionError, PickPlace, PrimitiveConfig, PrimitiveReport, TwoHanded,
-                             UnstableSimulationError, check_stable, execute, steps_for)
+                             UnstableSimulationError, check_stable, execute, settle)
 from tasks.names import CUSTOM_SPLIT, FAMILY_IDS, MODES, SPLITS, STREAMS as STREAM_NAMES
 from tasks.scene import Scene, SceneConfig
 from tasks.specs import Observation, action_spec, observation_spec, to_action
 
 STREAMS = {name: index for index, name in enumerate(STREAM_NAMES)}   # a stream's index keys its seeds
-SETTLE_AT_RESET_S = 0.3       # let the cloth come to rest on the table before the first observation
+SETTLE_AT_RESET_S = 0.3       # at most this long for the cloth to come to rest on the table before the first observation
 TRAIN_SHIFT_M = 0.02
 PLACE_MARGIN_M = 0.015       # the oracle stops this short of a target it would put a keypoint exactly on
 
@@ -178,8 +178,7 @@ class FoldingEnv(dm_env.Environment):
         self.scene = Scene(self.cloth.vertices, self.cloth.triangles, self.spec.mode, self.scene_config)
         self.history, self.failure, self._step = [], None, 0
         warnings_before = [w.number for w in self.scene.data.warning]
-        for _ in range(steps_for(SETTLE_AT_RESET_S, self.scene.model.opt.timestep)):
-            mujoco.mj_step(self.scene.model, self.scene.data)
+        settle(self.scene, self.primitive_config, SETTLE_AT_RESET_S)
         mujoco.mj_forward(self.scene.model, self.scene.data)   # see tasks.primitive.execute
         try:
             check_stable(self.scene.data, warnings_before)

@@ -62,7 +62,8 @@ class PrimitiveConfig:
     min_lift_m: float = 0.03            # the apex of a very short carry (the default apex is the fold radius)
     stack_radius_m: float = 0.02        # the cloth within this distance (top-down) of the place point is "beneath"
     hold_s: float = 0.05                # let the cloth follow before opening
-    settle_speed_m_s: float = 0.03      # at rest once 95 % of the vertices are slower than this ...
+    settle_speed_m_s: float = 0.03      # at rest once 95 % of the vertices are slower than this,
+    settle_max_speed_m_s: float = 0.1   # none is faster than this (see settle) ...
     settle_quiet_s: float = 0.025       # ... for this long without a break
     max_settle_s: float = 2.0
 
@@ -217,22 +218,13 @@ def execute(scene: Scene, action: Action, config: PrimitiveConfig = PrimitiveCon
     check_stable(data, warnings_before)
     data.eq_active[scene.grasp_eq_ids] = 0
 
-    settle_steps, quiet = 0, 0
-    dof = model.body_dofadr[scene.vertex_body_ids][:, None] + np.arange(3)
-    max_settle, quiet_needed = steps_for(config.max_settle_s, dt), steps_for(config.settle_quiet_s, dt)
-    while settle_steps < max_settle and quiet < quiet_needed:
+    def hold_hands() -> None:
         for c in carries:
             if c.hand.arm is not None:
                 c.hand.arm.control(data, c.end, np.zeros(3))
-        mujoco.mj_step(model, data)
-        settle_steps += 1
-        if on_step is not None:
-            on_step(sim_steps + settle_steps)
-        # The 95th percentile, not the maximum: in a stack a few vertices chatter against the layer beneath
-        # at 4-11 cm/s (sub-millimetre motion) for ever, and a maximum kept every trouser fold settling
-        # for the whole 2 s limit.
-        speed = np.quantile(np.linalg.norm(data.qvel[dof], axis=1), SETTLE_QUANTILE)
-        quiet = quiet + 1 if speed < config.settle_speed_m_s else 0
+
+    settle_steps = settle(scene, config, config.max_settle_s, hold_hands,
+                          None if on_step is None else (lambda k: on_step(sim_steps + k)))
     check_stable(data, warnings_before)
     for arm in scene.arms:
         arm.home(data)
@@ -241,6 +233,36 @@ def execute(scene: Scene, action: Action, config: PrimitiveConfig = PrimitiveCon
     mujoco.mj_forward(model, data)
     return PrimitiveReport(carries[0].vertex, sim_steps + settle_steps, settle_steps, time.perf_counter() - started,
                            max_strain, tuple(c.vertex for c in carries))
+
+
+def settle(scene: Scene, config: PrimitiveConfig, max_s: float, before_step: Callable[[], None] = lambda: None,
+           on_step: Callable[[int], None] | None = None) -> int:
+    """Steps the simulation until the cloth is at rest (at most `max_s`); returns the number of steps.
+
+    At rest: 95 % of the vertices slower than `settle_speed_m_s` and none faster than
+    `settle_max_speed_m_s`, for `settle_quiet_s` on end. The percentile, because in a stack a few
+    vertices chatter against the layer beneath at a few cm/s (sub-millimetre motion) for ever, and a
+    maximum alone kept every trouser fold settling for the whole limit; the cap, because the percentile
+    alone let a trouser hem corner that sprang up after release still move at 0.4 m/s when the move was
+    declared done, so the next move (and the score) read a cloth in mid-air.
+    """
+    import mujoco
+
+    model, data = scene.model, scene.data
+    dof = model.body_dofadr[scene.vertex_body_ids][:, None] + np.arange(3)
+    dt = model.opt.timestep
+    max_steps, quiet_needed = steps_for(max_s, dt), steps_for(config.settle_quiet_s, dt)
+    steps, quiet = 0, 0
+    while steps < max_steps and quiet < quiet_needed:
+        before_step()
+        mujoco.mj_step(model, data)
+        steps += 1
+        if on_step is not None:
+            on_step(steps)
+        speed = np.linalg.norm(data.qvel[dof], axis=1)
+        at_rest = np.quantile(speed, SETTLE_QUANTILE) < config.settle_speed_m_s and speed.max() < config.settle_max_speed_m_s
+        quiet = quiet + 1 if at_rest else 0
+    return steps
 
 
 def steps_for(duration_s: float, timestep_s: float) -> int:
