@@ -7,8 +7,11 @@ tables read them from there.
 executed is compared with the oracle's move from the very state the policy acted on (the simulator state
 is saved and the oracle's move run on a branch). The vertices that the oracle's move displaces by more
 than `MOVE_RULE.moved_min_m` are the ones the move is meant to move; the move succeeds when their mean
-distance from the oracle's result is below `moved_error_m` and the mean distance of all the other vertices
-is below `rest_error_m` (a move that displaces nothing that far is judged on the rest alone). The episode
+distance from the oracle's result is below `moved_error_m`, the mean distance of all the other vertices
+is below `rest_error_m` (a move that displaces nothing that far is judged on the rest alone), and every
+keypoint the move picks ends within `keypoint_error_m` of where the oracle's move put it. The mean over
+the moved part is forgiving near the crease, where a misplaced fold still lands close: a corner put 3 cm
+from the centre left the flap's mean error at 12-14 mm, while the corner itself was 27-30 mm off. The episode
 succeeds when the policy executed at least one move, nothing failed and every policy move succeeded. Scoring each move from its own start state keeps the error of one move
 from growing through the later moves (a 3 mm error in a towel's first diagonal fold became 20 mm after
 the second, measured), and scoring the moved part keeps a move that folds a small corner from passing by
@@ -23,6 +26,7 @@ success at IoU > 0.9 (the paper's real-robot metric).
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -44,21 +48,24 @@ def mean_particle_error(achieved: np.ndarray, reference: np.ndarray) -> float:
 @dataclass(frozen=True)
 class MoveRule:
     """The headline rule (see the module docstring); changing a threshold means renaming the rule."""
-    name: str = "counterfactual-move-v1"
+    name: str = "counterfactual-move-v2"
     moved_min_m: float = 0.01       # displaced more than this by the oracle's move: meant to move
     moved_error_m: float = 0.0125   # mean distance of those vertices from the oracle's result
     rest_error_m: float = 0.0125    # mean distance of every other vertex from the oracle's result
+    keypoint_error_m: float = 0.02  # distance of each picked keypoint from the oracle's result
 
-    def passes(self, moved_error_m: float, rest_error_m: float) -> bool:
+    def passes(self, moved_error_m: float, rest_error_m: float, keypoint_error_m: float = 0.0) -> bool:
         """One policy move passes; an episode passes when the policy acted, nothing failed and every
         policy move passed (benchmark.run.episode)."""
-        return moved_error_m < self.moved_error_m and rest_error_m < self.rest_error_m
+        return (moved_error_m < self.moved_error_m and rest_error_m < self.rest_error_m
+                and keypoint_error_m < self.keypoint_error_m)
 
     def describe(self) -> dict:
         return {**asdict(self), "text": (
             f"each policy move vs the oracle's move from the same state: mean error of the vertices the "
             f"oracle moves > {1000 * self.moved_min_m:g} mm below {1000 * self.moved_error_m:g} mm, of the "
-            f"others below {1000 * self.rest_error_m:g} mm; every policy move must pass")}
+            f"others below {1000 * self.rest_error_m:g} mm, each picked keypoint within "
+            f"{1000 * self.keypoint_error_m:g} mm of the oracle's; every policy move must pass")}
 
 
 @dataclass(frozen=True)
@@ -100,13 +107,15 @@ class MoveScore:
     moved_vertices: int
     moved_error_m: float
     rest_error_m: float
+    keypoint_error_m: float
     success: bool
 
 
 def move_score(before: np.ndarray, achieved: np.ndarray, oracle_after: np.ndarray,
-               rule: MoveRule = MOVE_RULE) -> MoveScore:
+               keypoints: Sequence[int] = (), rule: MoveRule = MOVE_RULE) -> MoveScore:
     """Scores one move: `achieved` (the policy's result) against `oracle_after` (the oracle's result from
-    the same state `before`); all (N, 3) vertex positions in metres."""
+    the same state `before`); all (N, 3) vertex positions in metres. `keypoints`: the vertices the
+    oracle's move picks (one per hand)."""
     before, achieved, oracle_after = (np.asarray(a, dtype=np.float64) for a in (before, achieved, oracle_after))
     if not before.shape == achieved.shape == oracle_after.shape:
         raise ValueError(f"cloth states differ in shape: {before.shape}, {achieved.shape}, {oracle_after.shape}")
@@ -114,9 +123,11 @@ def move_score(before: np.ndarray, achieved: np.ndarray, oracle_after: np.ndarra
     error = np.linalg.norm(achieved - oracle_after, axis=1)
     moved_error = float(error[meant].mean()) if meant.any() else 0.0
     rest_error = float(error[~meant].mean()) if (~meant).any() else 0.0
+    keypoint_error = float(error[list(keypoints)].max()) if len(keypoints) else 0.0
     # A move the oracle makes without displacing anything by more than moved_min_m (the half fold's middle
     # step, after its corners) asks only that the cloth end where the oracle's ends: the rest criterion.
-    return MoveScore(int(meant.sum()), moved_error, rest_error, rule.passes(moved_error, rest_error))
+    return MoveScore(int(meant.sum()), moved_error, rest_error, keypoint_error,
+                     rule.passes(moved_error, rest_error, keypoint_error))
 
 
 def top_down_mask(vertices: np.ndarray, triangles: np.ndarray,

@@ -63,6 +63,19 @@ def test_rule_fails_doing_nothing_and_folding_elsewhere():
     assert not move_score(before, dragged, oracle).success
 
 
+def test_rule_fails_a_fold_whose_picked_corner_lands_far_off():
+    # A misplaced fold rotates the flap about the crease: vertices near the crease land close, so the mean
+    # over the moved part stays under its threshold while the picked corner is 3 cm off.
+    before, oracle = _states()
+    rotated = oracle.copy()
+    rotated[:20, 1] += np.linspace(0.0, 0.02, 20)   # mean 1 cm, the last (picked) vertex 2 cm
+    rotated[19, 1] += 0.01
+    assert move_score(before, rotated, oracle).success                      # without the keypoint
+    scored = move_score(before, rotated, oracle, keypoints=[19])
+    assert not scored.success and scored.keypoint_error_m == pytest.approx(0.03)
+    assert move_score(before, oracle + [0.003, 0.0, 0.0], oracle, keypoints=[19]).success
+
+
 def test_rule_thresholds_are_recorded_with_its_name():
     described = MOVE_RULE.describe()
     assert described["name"] == MOVE_RULE.name and described["moved_error_m"] == MOVE_RULE.moved_error_m

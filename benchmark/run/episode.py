@@ -308,11 +308,12 @@ def _score_move(env: FoldingEnv, episode: _Episode, branch: _Branch, action: Act
         # The oracle itself fails from the state the policy acted on: the move cannot be scored.
         episode.fail("reference", f"oracle counterfactual of step {branch.planned_step}: {failure}",
                      "oracle counterfactual failed")
-        entry.update(moved_vertices=0, moved_error_m=None, rest_error_m=None, success=False)
+        entry.update(moved_vertices=0, moved_error_m=None, rest_error_m=None, keypoint_error_m=None, success=False)
     else:
-        score = move_score(branch.before, achieved, oracle_after)
+        keypoints = [env.cloth.keypoints[move.pick] for move in branch.planned.moves]
+        score = move_score(branch.before, achieved, oracle_after, keypoints)
         entry.update(moved_vertices=score.moved_vertices, moved_error_m=score.moved_error_m,
-                     rest_error_m=score.rest_error_m, success=score.success)
+                     rest_error_m=score.rest_error_m, keypoint_error_m=score.keypoint_error_m, success=score.success)
     episode.move_scores.append(entry)
 
 
