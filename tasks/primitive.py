@@ -58,7 +58,10 @@ class PrimitiveConfig:
     # the leg ended under the other leg's edge (no continuous collision detection for flex); 0.3 m/s: 0-3 %.
     carry_speed_m_s: float = 0.4
     min_carry_s: float = 0.35
-    place_clearance_m: float = 0.012    # lower the grasped vertex onto, not into, the layer beneath (2 radii)
+    # How far above the layer beneath the grasped vertex is let go: 3 radii, 3 mm above resting on it.
+    # From 4 radii (12 mm) a trouser fold could end 69 mm high; from 2 radii a two-handed half fold pressed
+    # 12 % of its flap into the layer beneath (picker, instance 1; measured with the settle rule below).
+    place_clearance_m: float = 0.009
     min_lift_m: float = 0.03            # the apex of a very short carry (the default apex is the fold radius)
     stack_radius_m: float = 0.02        # the cloth within this distance (top-down) of the place point is "beneath"
     hold_s: float = 0.05                # let the cloth follow before opening
