@@ -7,6 +7,18 @@ folded across them. Unused grid nodes are dropped. Vertices are ordered row by r
 then x ascending), lie at z = 0 and are centred so that their mean xy is the origin. +y is the
 top of the cloth (towel top edge, T-shirt collar, trousers waist) and +x its right seen from above.
 
+The square towel is the exception. A regular grid has straight lines of edges along its diagonals, and a
+crease along such a line is much cheaper in bending than one across triangles, so a corner fold snapped to
+the nearest one: a corner placed 3 cm to the side of its target slid 23-31 mm back after release, to within
+1 mm of where the oracle's corner lay, and 3 mm of noise left it within 1 mm too (8 placement directions x
+3 instances, arm mode). So the towel keeps its boundary and its two diagonals (the creases of the triangle
+fold, which must stay crisp) straight and on the grid, moves every other vertex by up to 0.3 of a cell in a
+fixed pseudo-random pattern and triangulates each quarter between the diagonals by Delaunay. A crease
+elsewhere then costs the same in every direction and position: the same offset corner stays 23-33 mm away
+from the oracle's, and 3 mm of noise moves it 2-5 mm. Creases across triangles cost more bending energy than
+creases along edges, which sprang folded corners open; the towel's mesh asks for a quarter of the bending
+stiffness (`ClothMesh.bending_scale`), which holds them.
+
 Sizes and proportion ranges drawn by `make_cloth` (metres; outlines snap to whole grid cells):
 
 - square: side U(0.28, 0.32); always 15 x 15 vertices (spacing side / 14).
@@ -35,6 +47,9 @@ CLOTH_KINDS = ("square", "rectangle", "tshirt", "trousers")
 # belongs to two triangles (a corner held by a single triangle flips over and stretches 35 % when
 # folded) and the centre is a vertex. 15 x 15 keeps the spacing close to the garments' 0.02 m.
 _TOWEL_VERTICES_PER_SIDE = 15
+_SQUARE_JITTER = 0.3          # of a cell: how far the towel's free vertices move off the grid
+_SQUARE_MESH_SEED = 20261215
+_SQUARE_BENDING_SCALE = 0.25
 # Vertices aimed at for a garment; cell rounding puts actual counts within about 10 % of this.
 _GARMENT_VERTICES = 250  # about the towel's 225: a garment action then costs well under 2x a towel action
 
@@ -47,6 +62,7 @@ class ClothMesh:
     triangles: (F, 3) int32 vertex indices, counter-clockwise seen from +z.
     keypoints: semantic name -> vertex index (the particles the oracle picks and places).
     spacing: grid edge length in metres along x (along y too, except for the rectangle).
+    bending_scale: factor on the material's bending stiffness that this mesh's creases need (tasks.scene).
     The arrays are stored as private read-only copies: `frozen` alone would not stop in-place
     edits of an array shared between environments.
     """
@@ -56,6 +72,7 @@ class ClothMesh:
     triangles: np.ndarray
     keypoints: dict[str, int]
     spacing: float
+    bending_scale: float = 1.0
 
     def __post_init__(self) -> None:
         for name, dtype in (("vertices", np.float64), ("triangles", np.int32)):
@@ -83,7 +100,7 @@ class ClothMesh:
         rotation = np.array([[c, -s], [s, c]])
         vertices = self.vertices.copy()
         vertices[:, :2] = vertices[:, :2] @ rotation.T + np.asarray(offset_xy, dtype=np.float64)
-        return ClothMesh(self.kind, vertices, self.triangles, self.keypoints, self.spacing)
+        return ClothMesh(self.kind, vertices, self.triangles, self.keypoints, self.spacing, self.bending_scale)
 
 
 def _grid_mesh(
@@ -143,11 +160,49 @@ def _towel_keypoints(n_rows: int, n_cols: int) -> dict[str, tuple[int, int]]:
 
 
 def square_cloth(side: float = 0.30) -> ClothMesh:
-    """The square towel: 15 x 15 vertices over side x side metres."""
+    """The square towel: 15 x 15 vertices over side x side metres, irregular but for its boundary and
+    diagonals (module docstring)."""
     n = _TOWEL_VERTICES_PER_SIDE
     keep = np.ones((n - 1, n - 1), dtype=bool)
     h = side / (n - 1)
-    return _grid_mesh("square", keep, h, h, _towel_keypoints(n, n))
+    grid = _grid_mesh("square", keep, h, h, _towel_keypoints(n, n))
+    return _irregular_between_diagonals(grid, n, h)
+
+
+def _signed_areas(xy: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    a, b, c = (xy[triangles[:, k]] for k in range(3))
+    return 0.5 * ((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
+
+
+def _irregular_between_diagonals(grid: ClothMesh, n: int, h: float) -> ClothMesh:
+    """The n x n grid `grid` (row-major nodes) with its interior vertices off the diagonals jittered and
+    each quarter between the diagonals triangulated by Delaunay."""
+    from scipy.spatial import Delaunay
+
+    row, col = np.divmod(np.arange(n * n), n)
+    along = col - row                 # 0 on the diagonal bottom-left -> top-right
+    across = col + row - (n - 1)      # 0 on the other one
+    fixed = (along == 0) | (across == 0) | (row % (n - 1) == 0) | (col % (n - 1) == 0)
+    # One fixed pattern for every towel, so the mesh is the same whatever the instance (only its size
+    # changes). A vertex next to a diagonal is 0.71 cells from it and moves at most 0.42: it stays
+    # in its quarter.
+    offsets = np.random.default_rng(_SQUARE_MESH_SEED).uniform(-1.0, 1.0, size=(n * n, 2)) * _SQUARE_JITTER * h
+    xy = grid.vertices[:, :2] + np.where(fixed[:, None], 0.0, offsets)
+    xy -= xy.mean(axis=0)
+    # Each quarter is a convex triangle, so the Delaunay triangulation of the vertices in or on it
+    # covers exactly it, and the diagonals (its sides) stay edges.
+    quarters = ((along >= 0) & (across <= 0), (along >= 0) & (across >= 0),
+                (along <= 0) & (across >= 0), (along <= 0) & (across <= 0))
+    triangles = np.concatenate([np.nonzero(q)[0][Delaunay(xy[q]).simplices] for q in quarters])
+    clockwise = _signed_areas(xy, triangles) < 0
+    triangles[clockwise] = triangles[clockwise][:, [0, 2, 1]]
+    areas = _signed_areas(xy, triangles)
+    side = h * (n - 1)
+    if abs(areas.sum() - side * side) > 1e-9 or areas.min() <= 1e-3 * h * h or len(np.unique(triangles)) != n * n:
+        raise RuntimeError("the towel's triangulation does not cover the square exactly once")  # a builder bug
+    vertices = np.column_stack([xy, np.zeros(n * n)])
+    return ClothMesh("square", vertices, triangles.astype(np.int32), grid.keypoints, grid.spacing,
+                     bending_scale=_SQUARE_BENDING_SCALE)
 
 
 def _rectangle_cloth(long_side: float, ratio: float) -> ClothMesh:

@@ -175,7 +175,8 @@ class FoldingEnv(dm_env.Environment):
     def reset(self) -> dm_env.TimeStep:
         import mujoco
         self.close()
-        self.scene = Scene(self.cloth.vertices, self.cloth.triangles, self.spec.mode, self.scene_config)
+        self.scene = Scene(self.cloth.vertices, self.cloth.triangles, self.spec.mode, self.scene_config,
+                           bending_scale=self.cloth.bending_scale)
         self.history, self.failure, self._step = [], None, 0
         warnings_before = [w.number for w in self.scene.data.warning]
         settle(self.scene, self.primitive_config, SETTLE_AT_RESET_S)

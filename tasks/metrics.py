@@ -169,22 +169,33 @@ def edge_strain(vertices: np.ndarray, edges: np.ndarray, rest_lengths: np.ndarra
     return np.abs(lengths / rest_lengths - 1.0)
 
 
-def layer_penetration(before: np.ndarray, after: np.ndarray, spacing_m: float, min_separation_m: float) -> float:
+def layer_penetration(before: np.ndarray, after: np.ndarray, triangles: np.ndarray, spacing_m: float,
+                      min_separation_m: float) -> float:
     """Fraction of the folded flap that ended up *below* the layer it was laid on, after one move.
 
     The flap is what moved more than three grid spacings (the vertices right at the crease, where the layers
-    necessarily meet, are left out), the base what moved less than half of one (in 3-D). A flap
-    vertex overlapping a base vertex in the top-down view (closer than half a spacing) must lie at least
-    `min_separation_m` (a vertex radius) above it: self-collision keeps layers two radii apart, and
-    without it the flap sinks into or below the base (25-50 % below, docs/reference.md §6).
+    necessarily meet, are left out), the base what moved less than half of one (in 3-D). A flap vertex
+    above a base triangle in the top-down view must lie at least `min_separation_m` (a vertex radius)
+    above the base's surface there (interpolated over the triangle): self-collision keeps layers two
+    radii apart, and without it the flap sinks into or below the base (25-50 % below, docs/reference.md
+    §6). Interpolating, rather than comparing with the nearest base vertex, measures irregular meshes,
+    whose layers do not lie vertex over vertex, as it does regular ones.
     """
     displacement = np.linalg.norm(after[:, :2] - before[:, :2], axis=1)
     flap = np.nonzero(displacement > 3 * spacing_m)[0]
     # The base stayed where it was in 3-D: the loop of a crease rises in place (2.4 cm in a two-handed
     # half fold) and the flap beside it is lower, which is no penetration.
-    base = np.nonzero(np.linalg.norm(after - before, axis=1) < 0.5 * spacing_m)[0]
+    still = np.linalg.norm(after - before, axis=1) < 0.5 * spacing_m
+    base = np.asarray(triangles)[still[np.asarray(triangles)].all(axis=1)]
     if len(flap) == 0 or len(base) == 0:
         return 0.0
-    gaps = np.linalg.norm(after[flap, None, :2] - after[None, base, :2], axis=2)
-    below = (gaps < 0.5 * spacing_m) & (after[flap, None, 2] < after[None, base, 2] + min_separation_m)
+    a, b, c = (after[base[:, k]] for k in range(3))                      # (T, 3) each
+    p = after[flap, None, :2]                                             # (F, 1, 2)
+    e1, e2, d = (b - a)[None, :, :2], (c - a)[None, :, :2], p - a[None, :, :2]
+    det = e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]
+    u = (d[..., 0] * e2[..., 1] - d[..., 1] * e2[..., 0]) / det
+    v = (e1[..., 0] * d[..., 1] - e1[..., 1] * d[..., 0]) / det
+    inside = (u >= 0) & (v >= 0) & (u + v <= 1)
+    surface = a[None, :, 2] + u * (b - a)[None, :, 2] + v * (c - a)[None, :, 2]
+    below = inside & (after[flap, None, 2] < surface + min_separation_m)
     return float(below.any(axis=1).mean())

@@ -137,7 +137,8 @@ def _frame(mode: str, config: SceneConfig) -> _Frame:
 class Scene:
     """A compiled scene with handles to what the primitive and the observations need."""
 
-    def __init__(self, vertices: np.ndarray, triangles: np.ndarray, mode: str, config: SceneConfig = SceneConfig()):
+    def __init__(self, vertices: np.ndarray, triangles: np.ndarray, mode: str, config: SceneConfig = SceneConfig(),
+                 bending_scale: float = 1.0):
         if mode not in MODES:
             raise ValueError(f"unknown mode {mode!r}; accepted: {', '.join(MODES)}")
         import mujoco
@@ -155,7 +156,10 @@ class Scene:
         cloth = root.worldbody.insert("flexcomp", frame.cloth_index, name="cloth", type="direct", dim=2,
                                       point=points.ravel().tolist(), element=np.asarray(triangles).ravel().tolist(),
                                       radius=material.radius_m, mass=mass, rgba=[0.2, 0.45, 0.8, 1.0])
-        cloth.elasticity.set_attributes(young=material.young_pa, poisson=material.poisson, thickness=material.thickness_m,
+        # MuJoCo's shell stretches with E t and bends with E t^3: scale t by sqrt(s) and E by 1 / sqrt(s) to
+        # scale bending by s (the mesh's ClothMesh.bending_scale) at the same in-plane stiffness.
+        thickness, young = material.thickness_m * np.sqrt(bending_scale), material.young_pa / np.sqrt(bending_scale)
+        cloth.elasticity.set_attributes(young=young, poisson=material.poisson, thickness=thickness,
                                         elastic2d=material.elastic2d, damping=material.damping)
         cloth.contact.set_attributes(condim=3, friction=[material.friction],
                                      selfcollide="auto" if material.self_collision else "none")

@@ -34,8 +34,11 @@ def meshes(kind: str) -> list[ClothMesh]:
 def grid_spacings(mesh: ClothMesh) -> tuple[float, float]:
     """(hx, hy) of an axis-aligned grid mesh: extent over the number of distinct coordinates - 1.
 
-    Every grid column and row holds at least one vertex in all kinds, so this is exact.
+    Every grid column and row holds at least one vertex in all kinds, so this is exact. The towel's
+    interior vertices are off the grid (tasks.cloth): its 15 boundary nodes per side are on it.
     """
+    if mesh.kind == "square":
+        return float(np.ptp(mesh.vertices[:, 0]) / 14), float(np.ptp(mesh.vertices[:, 1]) / 14)
     spacings = []
     for axis in (0, 1):
         coords = mesh.vertices[:, axis]
@@ -85,11 +88,14 @@ def test_mesh_is_a_valid_flat_single_piece(kind: str) -> None:
         assert mesh.spacing == pytest.approx(hx)
         lengths = mesh.rest_lengths()
         assert lengths.shape == (len(edges),)
-        assert lengths.min() >= min(hx, hy) - EPS and lengths.max() <= np.hypot(hx, hy) + EPS
+        if kind == "square":   # irregular: no sliver edges, none much longer than a cell diagonal
+            assert lengths.min() >= 0.3 * hx and lengths.max() <= 2.0 * hx
+        else:
+            assert lengths.min() >= min(hx, hy) - EPS and lengths.max() <= np.hypot(hx, hy) + EPS
 
 
-@pytest.mark.parametrize("kind", ("square", "tshirt", "trousers"))
-def test_garment_and_towel_cells_are_square(kind: str) -> None:
+@pytest.mark.parametrize("kind", ("tshirt", "trousers"))
+def test_garment_cells_are_square(kind: str) -> None:
     for mesh in meshes(kind):
         hx, hy = grid_spacings(mesh)
         assert hy == pytest.approx(hx)
@@ -107,25 +113,23 @@ def test_rectangle_spacing_nearly_isotropic_and_ratio_exact() -> None:
         assert len(np.unique(np.round(mesh.vertices[:, 0], 9))) == 15
 
 
-def test_towel_diagonals_alternate_in_a_checkerboard() -> None:
+def test_towel_keeps_its_diagonals_straight_and_nothing_else_on_the_grid() -> None:
+    # tasks.cloth: straight lines of edges are where a crease snaps to, so only the triangle fold's
+    # creases (the diagonals) and the boundary may be straight.
     mesh = square_cloth()
-    h = mesh.spacing
-    cols = np.round((mesh.vertices[:, 0] - mesh.vertices[:, 0].min()) / h).astype(int)
-    rows = np.round((mesh.vertices[:, 1] - mesh.vertices[:, 1].min()) / h).astype(int)
-    node = {(r, c): i for i, (r, c) in enumerate(zip(rows, cols))}
+    h, n = mesh.spacing, 15
+    corner = mesh.vertices[:, :2].min(axis=0)
+    node = np.round((mesh.vertices[:, :2] - corner) / h)
+    off_grid = np.linalg.norm((mesh.vertices[:, :2] - corner) / h - node, axis=1) > 0.02
+    rows, cols = np.divmod(np.arange(n * n), n)
+    on_lines = (rows == cols) | (rows + cols == n - 1) | (rows % (n - 1) == 0) | (cols % (n - 1) == 0)
+    assert not off_grid[on_lines].any() and off_grid[~on_lines].mean() > 0.9
     edges = {tuple(e) for e in mesh.edges().tolist()}
-
-    def has(a: int, b: int) -> bool:
-        return (min(a, b), max(a, b)) in edges
-
-    rising = np.zeros((14, 14), dtype=bool)
-    for r in range(14):
-        for c in range(14):
-            up = has(node[r, c], node[r + 1, c + 1])
-            down = has(node[r, c + 1], node[r + 1, c])
-            assert up != down, "each cell has exactly one diagonal"
-            rising[r, c] = up
-    assert np.all(rising[:, 1:] != rising[:, :-1]) and np.all(rising[1:, :] != rising[:-1, :])
+    for k in range(n - 1):
+        assert (k * n + k, (k + 1) * n + k + 1) in edges                      # bottom-left -> top-right
+        assert (k * n + n - 1 - k, (k + 1) * n + n - 2 - k) in edges           # bottom-right -> top-left
+    assert mesh.bending_scale == 0.25
+    np.testing.assert_array_equal(mesh.vertices, square_cloth().vertices)    # one fixed pattern
 
 
 def test_default_towel_matches_reference_settings() -> None:

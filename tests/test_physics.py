@@ -95,7 +95,7 @@ def test_oracle_episode_is_stable(oracle_episode):
 def test_no_layer_passes_through_another(oracle_episode):
     env, moves, _ = oracle_episode
     radius = env.scene_config.material.radius_m
-    fractions = [layer_penetration(before, after, env.cloth.spacing, radius) for before, after, _ in moves]
+    fractions = [layer_penetration(before, after, env.cloth.triangles, env.cloth.spacing, radius) for before, after, _ in moves]
     assert max(fractions) <= PENETRATION_BOUND, fractions
 
 
@@ -130,7 +130,9 @@ def test_self_collision_is_what_keeps_layers_apart():
     env.reset()
     before = env.cloth_positions()
     env.step(env.oracle_action())
-    assert layer_penetration(before, env.cloth_positions(), env.cloth.spacing, env.scene_config.material.radius_m) > 0.5
+    # 47 % of the flap below the base without self-collision (0 % with it), against a bound of 5 %.
+    assert layer_penetration(before, env.cloth_positions(), env.cloth.triangles, env.cloth.spacing,
+                             env.scene_config.material.radius_m) > 0.3
     env.close()
 
 
@@ -157,8 +159,9 @@ def test_instances_and_streams_differ():
 
 
 def test_unstable_simulation_is_a_failed_episode_not_a_crash():
-    # A 40 ms step with a very stiff cloth diverges; MuJoCo would reset silently, we report it.
-    env = FoldingEnv(TaskSpec("corner", 0, "seen", "picker"),
+    # A 40 ms step with a very stiff cloth diverges; MuJoCo would reset silently, we report it. (The towel,
+    # with a quarter of the bending stiffness, stays stable even so; the rectangle does not.)
+    env = FoldingEnv(TaskSpec("half", 0, "seen", "picker"),
                      scene_config=SceneConfig(timestep_s=0.04, material=ClothMaterial(young_pa=1e9)))
     timestep = env.reset()
     while not timestep.last():
@@ -191,7 +194,8 @@ def test_arm_mode_episode_folds_like_the_picker():
         env.step(action)
     assert env.failure is None
     assert np.linalg.norm(probe.at_release[0][0][:2] - action.validated().place[:2]) < LANDING_BOUND_M
-    assert layer_penetration(before, env.cloth_positions(), env.cloth.spacing, env.scene_config.material.radius_m) <= PENETRATION_BOUND
+    assert layer_penetration(before, env.cloth_positions(), env.cloth.triangles, env.cloth.spacing,
+                             env.scene_config.material.radius_m) <= PENETRATION_BOUND
     env.close()
 
 
