@@ -21,7 +21,7 @@ from tasks.env import FoldingEnv, TaskSpec
 from tasks.families import FAMILY_IDS
 from tasks.fidelity import ideal_fold, silhouette_agreement
 from tasks.metrics import edge_strain, layer_penetration
-from tasks.primitive import InvalidActionError, PickPlace, hands_of
+from tasks.primitive import InvalidActionError, PickPlace, execute, hands_of
 from tasks.scene import MODES, ClothMaterial, SceneConfig
 
 CARRY_STRAIN_BOUND = 0.20
@@ -121,6 +121,40 @@ def test_picked_keypoint_reaches_its_target(oracle_episode):
         assert len(released) == len(places)
         for point in released:   # each hand's vertex at its own place (which hand took which is the scene's)
             assert min(np.linalg.norm(point[:2] - place[:2]) for place in places) < LANDING_BOUND_M
+
+
+@pytest.mark.parametrize("side", (1.0, -1.0))
+def test_a_corner_placed_to_the_side_stays_where_it_was_placed(side):
+    # On the regular grid a corner placed 3 cm to the side of its target slid back to within 1.3 mm of the
+    # oracle's corner (the crease snapped to a straight line of edges), so no rule could fail the fold.
+    # Measured on the irregular towel (arm mode, instance 1): 1-5 mm from its place, 27-31 mm from the oracle's.
+    env = FoldingEnv(TaskSpec("corner", 1, "seen", "arm"), render_observations=False)
+    env.reset()
+    action = env.oracle_action()
+    start = env.save_state()
+    corner = int(np.argmin(np.linalg.norm(env.cloth_positions()[:, :2] - action.pick[:2], axis=1)))
+    execute(env.scene, action, env.primitive_config)
+    oracle_corner = env.cloth_positions()[corner, :2].copy()
+    env.restore_state(start)
+    direction = (action.place - action.pick)[:2] / np.linalg.norm((action.place - action.pick)[:2])
+    place = action.place + side * 0.03 * np.array([-direction[1], direction[0], 0.0])
+    execute(env.scene, PickPlace(action.pick, place), env.primitive_config)
+    landed = env.cloth_positions()[corner, :2]
+    assert np.linalg.norm(landed - place[:2]) < 0.01 and np.linalg.norm(landed - oracle_corner) > 0.02
+    env.close()
+
+
+def test_layer_penetration_interpolates_the_layer_beneath():
+    # A base triangle on the table and one flap vertex over its interior, far from every base vertex:
+    # the nearest-vertex comparison of regular meshes would not see it at all.
+    triangles = np.array([[0, 1, 2], [3, 4, 5]])
+    before = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.1, 0.0],
+                       [0.3, 0.3, 0.0], [0.31, 0.3, 0.0], [0.3, 0.31, 0.0]])
+    after = before.copy()
+    after[3:, :2] = [[0.03, 0.03], [0.2, 0.2], [0.03, 0.2]]     # the flap's vertices moved > 3 spacings
+    for z, expected in ((0.006, 0.0), (0.002, 1 / 3)):
+        after[3, 2] = z            # over the base triangle's interior, 6 mm or 2 mm above it
+        assert layer_penetration(before, after, triangles, 0.02, 0.003) == pytest.approx(expected)
 
 
 def test_self_collision_is_what_keeps_layers_apart():
