@@ -252,12 +252,12 @@ def test_oracle_sees_a_vertex_pressed_into_the_table_on_the_table_top():
 # ---------------------------------------------------------------------------------------------------
 # Fold fidelity: the oracle's folds against the ideal (paper) folds of the flat mesh (tasks.fidelity)
 # ---------------------------------------------------------------------------------------------------
-# Measured on instance 1 of each family (picker mode) and on instances 0-2 in the README's table;
+# Measured on instance 1 of each family (picker mode) and on instances 0 and 1 in the README's table;
 # bounds leave a margin for other instances. Multi-layer folds are the weak spot: the towel's second
 # diagonal fold ends as a 5 cm tent over 4 layers, and folding a stack drags the layer beneath.
 SILHOUETTE_IOU = {"corner": 0.8, "triangle": 0.8, "half": 0.75, "tshirt": 0.75, "trousers": 0.65}
 STAY_MEAN_BOUND_M = 0.016      # mean displacement of the cloth beyond the fold line (more than 2 spacings)
-STACK_ALLOWANCE_M = 0.04       # above the ideal stack of `layers` x 2 radii (trousers: 6.0 cm, its loop)
+STACK_ALLOWANCE_M = 0.04       # above the ideal stack of `layers` x 2 radii (trousers: 5.6 cm, its loop)
 
 
 def _subtasks(env: FoldingEnv):

@@ -68,8 +68,8 @@ def test_rule_fails_a_fold_whose_picked_corner_lands_far_off():
     # over the moved part stays under its threshold while the picked corner is 3 cm off.
     before, oracle = _states()
     rotated = oracle.copy()
-    rotated[:20, 1] += np.linspace(0.0, 0.02, 20)   # mean 1 cm, the last (picked) vertex 2 cm
-    rotated[19, 1] += 0.01
+    rotated[:20, 1] += np.linspace(0.0, 0.02, 20)   # mean 1 cm, the last (picked) vertex 2 cm ...
+    rotated[19, 1] += 0.01                           # ... and then 3 cm
     assert move_score(before, rotated, oracle).success                      # without the keypoint
     scored = move_score(before, rotated, oracle, keypoints=[19])
     assert not scored.success and scored.keypoint_error_m == pytest.approx(0.03)
