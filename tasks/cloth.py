@@ -15,9 +15,16 @@ the nearest one: a corner placed 3 cm to the side of its target slid 23-31 mm ba
 fold, which must stay crisp) straight and on the grid, moves every other vertex by up to 0.3 of a cell in a
 fixed pseudo-random pattern and triangulates each quarter between the diagonals by Delaunay. A crease
 elsewhere then costs the same in every direction and position: the same offset corner stays 23-33 mm away
-from the oracle's, and 3 mm of noise moves it 2-5 mm. Creases across triangles cost more bending energy than
-creases along edges, which sprang folded corners open; the towel's mesh asks for a quarter of the bending
-stiffness (`ClothMesh.bending_scale`), which holds them.
+from the oracle's, and 3 mm of noise moves it 2-5 mm.
+
+A crease across flat triangles cannot fold without stretching them, so such a crease stores elastic energy
+that the towel's light weight cannot hold by friction: folded corners slid open after release. Two
+factors on the material (tasks.scene) let it lie: a quarter of the bending stiffness
+(`ClothMesh.bending_scale`) and half the Young's modulus (`ClothMesh.young_scale`). With the bending
+factor alone, a corner folded with 3 mm of noise in its pick and place ended 13-49 mm from the oracle's in
+5 of 72 moves (arm mode, instances 0-3, 6 draws per move), and in picker mode an oracle corner fold slid
+67-84 mm open in 5 of 8 instances; with both, 1 of 108 moves (instances 0-5; 19 mm) and none of the 8
+(every corner within 13 mm of its place point).
 
 Sizes and proportion ranges drawn by `make_cloth` (metres; outlines snap to whole grid cells):
 
@@ -43,13 +50,14 @@ import numpy as np
 
 CLOTH_KINDS = ("square", "rectangle", "tshirt", "trousers")
 
-# An even number of cells per side: then the checkerboard is mirror-symmetric, every corner vertex
-# belongs to two triangles (a corner held by a single triangle flips over and stretches 35 % when
-# folded) and the centre is a vertex. 15 x 15 keeps the spacing close to the garments' 0.02 m.
+# An even number of cells per side: then the rectangle's checkerboard is mirror-symmetric, every corner
+# vertex belongs to two triangles (a corner held by a single triangle flips over and stretches 35 % when
+# folded) and the towel's centre is a vertex. 15 x 15 keeps the spacing close to the garments' 0.02 m.
 _TOWEL_VERTICES_PER_SIDE = 15
 _SQUARE_JITTER = 0.3          # of a cell: how far the towel's free vertices move off the grid
 _SQUARE_MESH_SEED = 20261215
 _SQUARE_BENDING_SCALE = 0.25
+_SQUARE_YOUNG_SCALE = 0.5
 # Vertices aimed at for a garment; cell rounding puts actual counts within about 10 % of this.
 _GARMENT_VERTICES = 250  # about the towel's 225: a garment action then costs well under 2x a towel action
 
@@ -61,8 +69,10 @@ class ClothMesh:
     vertices: (N, 3) float64 rest positions in metres (z == 0 until `transformed` moves them).
     triangles: (F, 3) int32 vertex indices, counter-clockwise seen from +z.
     keypoints: semantic name -> vertex index (the particles the oracle picks and places).
-    spacing: grid edge length in metres along x (along y too, except for the rectangle).
+    spacing: grid edge length in metres along x (along y too, except for the rectangle); for the towel,
+        whose free vertices are jittered off the grid, the grid's nominal spacing.
     bending_scale: factor on the material's bending stiffness that this mesh's creases need (tasks.scene).
+    young_scale: factor on the material's Young's modulus (stretching and bending alike) for this mesh.
     The arrays are stored as private read-only copies: `frozen` alone would not stop in-place
     edits of an array shared between environments.
     """
@@ -73,6 +83,7 @@ class ClothMesh:
     keypoints: dict[str, int]
     spacing: float
     bending_scale: float = 1.0
+    young_scale: float = 1.0
 
     def __post_init__(self) -> None:
         for name, dtype in (("vertices", np.float64), ("triangles", np.int32)):
@@ -100,7 +111,8 @@ class ClothMesh:
         rotation = np.array([[c, -s], [s, c]])
         vertices = self.vertices.copy()
         vertices[:, :2] = vertices[:, :2] @ rotation.T + np.asarray(offset_xy, dtype=np.float64)
-        return ClothMesh(self.kind, vertices, self.triangles, self.keypoints, self.spacing, self.bending_scale)
+        return ClothMesh(self.kind, vertices, self.triangles, self.keypoints, self.spacing, self.bending_scale,
+                         self.young_scale)
 
 
 def _grid_mesh(
@@ -202,7 +214,7 @@ def _irregular_between_diagonals(grid: ClothMesh, n: int, h: float) -> ClothMesh
         raise RuntimeError("the towel's triangulation does not cover the square exactly once")  # a builder bug
     vertices = np.column_stack([xy, np.zeros(n * n)])
     return ClothMesh("square", vertices, triangles.astype(np.int32), grid.keypoints, grid.spacing,
-                     bending_scale=_SQUARE_BENDING_SCALE)
+                     bending_scale=_SQUARE_BENDING_SCALE, young_scale=_SQUARE_YOUNG_SCALE)
 
 
 def _rectangle_cloth(long_side: float, ratio: float) -> ClothMesh:

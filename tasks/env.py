@@ -176,7 +176,7 @@ class FoldingEnv(dm_env.Environment):
         import mujoco
         self.close()
         self.scene = Scene(self.cloth.vertices, self.cloth.triangles, self.spec.mode, self.scene_config,
-                           bending_scale=self.cloth.bending_scale)
+                           bending_scale=self.cloth.bending_scale, young_scale=self.cloth.young_scale)
         self.history, self.failure, self._step = [], None, 0
         warnings_before = [w.number for w in self.scene.data.warning]
         settle(self.scene, self.primitive_config, SETTLE_AT_RESET_S)

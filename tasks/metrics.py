@@ -3,19 +3,22 @@
 Two rules score an episode; both are written into every summary.json (name, thresholds, text), and the
 tables read them from there.
 
-``move`` (the headline rule, validated by the probe policies of `bench validate`): every move the policy
-executed is compared with the oracle's move from the very state the policy acted on (the simulator state
-is saved and the oracle's move run on a branch). The vertices that the oracle's move displaces by more
-than `MOVE_RULE.moved_min_m` are the ones the move is meant to move; the move succeeds when their mean
-distance from the oracle's result is below `moved_error_m`, the mean distance of all the other vertices
-is below `rest_error_m` (a move that displaces nothing that far is judged on the rest alone), and every
-keypoint the move picks ends within `keypoint_error_m` of where the oracle's move put it. The mean over
-the moved part is forgiving near the crease, where a misplaced fold still lands close: a corner put 3 cm
-from the centre left the flap's mean error at 12-14 mm, while the corner itself was 27-30 mm off. The episode
-succeeds when the policy executed at least one move, nothing failed and every policy move succeeded. Scoring each move from its own start state keeps the error of one move
-from growing through the later moves (a 3 mm error in a towel's first diagonal fold became 20 mm after
-the second, measured), and scoring the moved part keeps a move that folds a small corner from passing by
-doing nothing.
+``move`` (the headline rule, `counterfactual-move-v1`, validated by the probe policies of `bench validate`):
+every move the policy executed is compared with the oracle's move from the very state the policy acted on
+(the simulator state is saved and the oracle's move run on a branch). The vertices that the oracle's move
+displaces by more than `MOVE_RULE.moved_min_m` are the ones the move is meant to move; the move succeeds
+when their mean distance from the oracle's result is below `moved_error_m` and the mean distance of all
+the other vertices is below `rest_error_m` (a move that displaces nothing that far is judged on the rest
+alone). The episode succeeds when the policy executed at least one move, nothing failed and every policy
+move succeeded. Scoring each move from its own start state keeps the error of one move from growing
+through the later moves (a 3 mm error in a towel's first diagonal fold became 20 mm after the second,
+measured), and scoring the moved part keeps a move that folds a small corner from passing by doing nothing.
+
+How far each picked keypoint ends from the oracle's is recorded with every move (`keypoint_error_m`) but
+is not part of the rule. A bound on it (20 mm, rule v2) was tried over the full protocol of probes and
+rejected: it failed noisy-oracle moves whose flap corner, laid on the edge of the layer beneath, tipped
+over that edge or not (the keypoint 21-47 mm off, the flap's mean 3-9 mm), and on the irregular towel it
+rejected no more 30 mm offsets than the mean over the moved part does (10 against 12 of 300 episodes).
 
 ``paper`` (the paper's rule, kept so our numbers compare with its tables): the mean distance between
 corresponding vertices of the FINAL cloth and of the oracle's own rollout from the same initial state is
@@ -48,24 +51,21 @@ def mean_particle_error(achieved: np.ndarray, reference: np.ndarray) -> float:
 @dataclass(frozen=True)
 class MoveRule:
     """The headline rule (see the module docstring); changing a threshold means renaming the rule."""
-    name: str = "counterfactual-move-v2"
+    name: str = "counterfactual-move-v1"
     moved_min_m: float = 0.01       # displaced more than this by the oracle's move: meant to move
     moved_error_m: float = 0.0125   # mean distance of those vertices from the oracle's result
     rest_error_m: float = 0.0125    # mean distance of every other vertex from the oracle's result
-    keypoint_error_m: float = 0.02  # distance of each picked keypoint from the oracle's result
 
-    def passes(self, moved_error_m: float, rest_error_m: float, keypoint_error_m: float = 0.0) -> bool:
+    def passes(self, moved_error_m: float, rest_error_m: float) -> bool:
         """One policy move passes; an episode passes when the policy acted, nothing failed and every
         policy move passed (benchmark.run.episode)."""
-        return (moved_error_m < self.moved_error_m and rest_error_m < self.rest_error_m
-                and keypoint_error_m < self.keypoint_error_m)
+        return moved_error_m < self.moved_error_m and rest_error_m < self.rest_error_m
 
     def describe(self) -> dict:
         return {**asdict(self), "text": (
             f"each policy move vs the oracle's move from the same state: mean error of the vertices the "
             f"oracle moves > {1000 * self.moved_min_m:g} mm below {1000 * self.moved_error_m:g} mm, of the "
-            f"others below {1000 * self.rest_error_m:g} mm, each picked keypoint within "
-            f"{1000 * self.keypoint_error_m:g} mm of the oracle's; every policy move must pass")}
+            f"others below {1000 * self.rest_error_m:g} mm; every policy move must pass")}
 
 
 @dataclass(frozen=True)
@@ -107,15 +107,15 @@ class MoveScore:
     moved_vertices: int
     moved_error_m: float
     rest_error_m: float
-    keypoint_error_m: float
+    keypoint_error_m: float     # recorded, not judged (see the module docstring)
     success: bool
 
 
 def move_score(before: np.ndarray, achieved: np.ndarray, oracle_after: np.ndarray,
-               keypoints: Sequence[int] = (), rule: MoveRule = MOVE_RULE) -> MoveScore:
+               keypoints: Sequence[int], rule: MoveRule = MOVE_RULE) -> MoveScore:
     """Scores one move: `achieved` (the policy's result) against `oracle_after` (the oracle's result from
     the same state `before`); all (N, 3) vertex positions in metres. `keypoints`: the vertices the
-    oracle's move picks (one per hand)."""
+    oracle's move picks (one per hand; at least one)."""
     before, achieved, oracle_after = (np.asarray(a, dtype=np.float64) for a in (before, achieved, oracle_after))
     if not before.shape == achieved.shape == oracle_after.shape:
         raise ValueError(f"cloth states differ in shape: {before.shape}, {achieved.shape}, {oracle_after.shape}")
@@ -123,11 +123,13 @@ def move_score(before: np.ndarray, achieved: np.ndarray, oracle_after: np.ndarra
     error = np.linalg.norm(achieved - oracle_after, axis=1)
     moved_error = float(error[meant].mean()) if meant.any() else 0.0
     rest_error = float(error[~meant].mean()) if (~meant).any() else 0.0
-    keypoint_error = float(error[list(keypoints)].max()) if len(keypoints) else 0.0
+    if len(keypoints) == 0:
+        raise ValueError("move_score needs the vertices the oracle's move picks (one per hand), got none")
+    keypoint_error = float(error[list(keypoints)].max())
     # A move the oracle makes without displacing anything by more than moved_min_m (the half fold's middle
     # step, after its corners) asks only that the cloth end where the oracle's ends: the rest criterion.
     return MoveScore(int(meant.sum()), moved_error, rest_error, keypoint_error,
-                     rule.passes(moved_error, rest_error, keypoint_error))
+                     rule.passes(moved_error, rest_error))
 
 
 def top_down_mask(vertices: np.ndarray, triangles: np.ndarray,
@@ -177,8 +179,8 @@ def layer_penetration(before: np.ndarray, after: np.ndarray, triangles: np.ndarr
     necessarily meet, are left out), the base what moved less than half of one (in 3-D). A flap vertex
     above a base triangle in the top-down view must lie at least `min_separation_m` (a vertex radius)
     above the base's surface there (interpolated over the triangle): self-collision keeps layers two
-    radii apart, and without it the flap sinks into or below the base (25-50 % below, docs/reference.md
-    §6). Interpolating, rather than comparing with the nearest base vertex, measures irregular meshes,
+    radii apart, and without it the flap sinks into or below the base (47-93 % of the flap, measured over
+    every family). Interpolating, rather than comparing with the nearest base vertex, measures irregular meshes,
     whose layers do not lie vertex over vertex, as it does regular ones.
     """
     displacement = np.linalg.norm(after[:, :2] - before[:, :2], axis=1)
@@ -193,9 +195,12 @@ def layer_penetration(before: np.ndarray, after: np.ndarray, triangles: np.ndarr
     p = after[flap, None, :2]                                             # (F, 1, 2)
     e1, e2, d = (b - a)[None, :, :2], (c - a)[None, :, :2], p - a[None, :, :2]
     det = e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]
+    # A base triangle seen edge-on from above (a crease loop standing up) covers no area: nothing lies above it.
+    covers = np.abs(det) > 1e-12
+    det = np.where(covers, det, 1.0)
     u = (d[..., 0] * e2[..., 1] - d[..., 1] * e2[..., 0]) / det
     v = (e1[..., 0] * d[..., 1] - e1[..., 1] * d[..., 0]) / det
-    inside = (u >= 0) & (v >= 0) & (u + v <= 1)
+    inside = covers & (u >= 0) & (v >= 0) & (u + v <= 1)
     surface = a[None, :, 2] + u * (b - a)[None, :, 2] + v * (c - a)[None, :, 2]
     below = inside & (after[flap, None, 2] < surface + min_separation_m)
     return float(below.any(axis=1).mean())

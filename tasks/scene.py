@@ -138,7 +138,7 @@ class Scene:
     """A compiled scene with handles to what the primitive and the observations need."""
 
     def __init__(self, vertices: np.ndarray, triangles: np.ndarray, mode: str, config: SceneConfig = SceneConfig(),
-                 bending_scale: float = 1.0):
+                 bending_scale: float = 1.0, young_scale: float = 1.0):
         if mode not in MODES:
             raise ValueError(f"unknown mode {mode!r}; accepted: {', '.join(MODES)}")
         import mujoco
@@ -157,8 +157,10 @@ class Scene:
                                       point=points.ravel().tolist(), element=np.asarray(triangles).ravel().tolist(),
                                       radius=material.radius_m, mass=mass, rgba=[0.2, 0.45, 0.8, 1.0])
         # MuJoCo's shell stretches with E t and bends with E t^3: scale t by sqrt(s) and E by 1 / sqrt(s) to
-        # scale bending by s (the mesh's ClothMesh.bending_scale) at the same in-plane stiffness.
-        thickness, young = material.thickness_m * np.sqrt(bending_scale), material.young_pa / np.sqrt(bending_scale)
+        # scale bending by s (the mesh's ClothMesh.bending_scale) at the same in-plane stiffness; the mesh's
+        # young_scale then scales both.
+        thickness = material.thickness_m * np.sqrt(bending_scale)
+        young = material.young_pa * young_scale / np.sqrt(bending_scale)
         cloth.elasticity.set_attributes(young=young, poisson=material.poisson, thickness=thickness,
                                         elastic2d=material.elastic2d, damping=material.damping)
         cloth.contact.set_attributes(condim=3, friction=[material.friction],

@@ -128,7 +128,7 @@ def test_towel_keeps_its_diagonals_straight_and_nothing_else_on_the_grid() -> No
     for k in range(n - 1):
         assert (k * n + k, (k + 1) * n + k + 1) in edges                      # bottom-left -> top-right
         assert (k * n + n - 1 - k, (k + 1) * n + n - 2 - k) in edges           # bottom-right -> top-left
-    assert mesh.bending_scale == 0.25
+    assert mesh.bending_scale == 0.25 and mesh.young_scale == 0.5
     np.testing.assert_array_equal(mesh.vertices, square_cloth().vertices)    # one fixed pattern
 
 

@@ -47,33 +47,33 @@ def _states():
 
 def test_rule_passes_the_oracle_and_small_errors():
     before, oracle = _states()
-    assert move_score(before, oracle, oracle).success
-    assert move_score(before, oracle + [0.003, 0.0, 0.0], oracle).success
+    assert move_score(before, oracle, oracle, [19]).success
+    assert move_score(before, oracle + [0.003, 0.0, 0.0], oracle, [19]).success
 
 
 def test_rule_fails_doing_nothing_and_folding_elsewhere():
     before, oracle = _states()
-    nothing = move_score(before, before, oracle)
+    nothing = move_score(before, before, oracle, [19])
     assert not nothing.success and nothing.moved_vertices == 20 and nothing.moved_error_m == pytest.approx(0.08)
     off = oracle.copy()
     off[:20, 0] += 0.03              # the fold landed 3 cm away
-    assert not move_score(before, off, oracle).success
+    assert not move_score(before, off, oracle, [19]).success
     dragged = oracle.copy()
     dragged[20:, 1] += 0.02          # the right part moved, but the rest of the cloth was dragged 2 cm
-    assert not move_score(before, dragged, oracle).success
+    assert not move_score(before, dragged, oracle, [19]).success
 
 
-def test_rule_fails_a_fold_whose_picked_corner_lands_far_off():
-    # A misplaced fold rotates the flap about the crease: vertices near the crease land close, so the mean
-    # over the moved part stays under its threshold while the picked corner is 3 cm off.
+def test_the_picked_keypoint_is_recorded_and_required():
+    # Recorded for analysis, not judged: a flap whose corner tipped 3 cm over an edge while the rest of it
+    # lies within 1 cm of the oracle's (tasks.metrics explains why rule v1 has no keypoint bound).
     before, oracle = _states()
-    rotated = oracle.copy()
-    rotated[:20, 1] += np.linspace(0.0, 0.02, 20)   # mean 1 cm, the last (picked) vertex 2 cm ...
-    rotated[19, 1] += 0.01                           # ... and then 3 cm
-    assert move_score(before, rotated, oracle).success                      # without the keypoint
-    scored = move_score(before, rotated, oracle, keypoints=[19])
-    assert not scored.success and scored.keypoint_error_m == pytest.approx(0.03)
-    assert move_score(before, oracle + [0.003, 0.0, 0.0], oracle, keypoints=[19]).success
+    tipped = oracle.copy()
+    tipped[:20, 1] += np.linspace(0.0, 0.02, 20)
+    tipped[19, 1] += 0.01
+    scored = move_score(before, tipped, oracle, [19])
+    assert scored.success and scored.keypoint_error_m == pytest.approx(0.03)
+    with pytest.raises(ValueError, match="picks"):
+        move_score(before, oracle, oracle, [])
 
 
 def test_rule_thresholds_are_recorded_with_its_name():
@@ -211,8 +211,8 @@ def test_bench_validate_writes_its_table_and_rebuilds_it_without_simulating(tmp_
 def test_a_move_that_displaces_nothing_is_judged_on_the_whole_cloth():
     before, _ = _states()
     touch_up = before + [0.004, 0.0, 0.0]          # the oracle's move shifts everything by 4 mm only
-    assert move_score(before, before, touch_up).success
-    assert not move_score(before, before + [0.03, 0.0, 0.0], touch_up).success
+    assert move_score(before, before, touch_up, [0]).success
+    assert not move_score(before, before + [0.03, 0.0, 0.0], touch_up, [0]).success
 
 
 def test_an_impossible_oracle_action_is_not_the_policy_s_and_does_not_crash_the_episode():
