@@ -19,8 +19,9 @@ from the oracle's, and 3 mm of noise moves it 2-5 mm.
 
 A crease across flat triangles cannot fold without stretching them, so such a crease stores elastic energy
 that the towel's light weight cannot hold by friction: folded corners slid open after release. Two
-factors on the material (tasks.scene) let it lie: a quarter of the bending stiffness
-(`ClothMesh.bending_scale`) and half the Young's modulus (`ClothMesh.young_scale`). With the bending
+factors on the material (tasks.scene) let it lie: a quarter of the bending stiffness at the same in-plane
+stiffness (`ClothMesh.bending_scale`), then half the Young's modulus (`ClothMesh.young_scale`): half the
+material's in-plane and an eighth of its bending stiffness. With the bending
 factor alone, a corner folded with 3 mm of noise in its pick and place ended 13-49 mm from the oracle's in
 5 of 72 moves (arm mode, instances 0-3, 6 draws per move), and in picker mode an oracle corner fold slid
 67-84 mm open in 5 of 8 instances; with both, 1 of 108 moves (instances 0-5; 19 mm) and none of the 8
@@ -44,6 +45,7 @@ simulator's cost grows with vertex count, and garments must simulate within twic
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -71,8 +73,10 @@ class ClothMesh:
     keypoints: semantic name -> vertex index (the particles the oracle picks and places).
     spacing: grid edge length in metres along x (along y too, except for the rectangle); for the towel,
         whose free vertices are jittered off the grid, the grid's nominal spacing.
-    bending_scale: factor on the material's bending stiffness that this mesh's creases need (tasks.scene).
-    young_scale: factor on the material's Young's modulus (stretching and bending alike) for this mesh.
+    bending_scale: factor on the material's bending stiffness at the same in-plane stiffness, which this
+        mesh's creases need (tasks.scene).
+    young_scale: factor on the material's Young's modulus, so on stretching and bending alike; the towel's
+        shell has half the material's in-plane stiffness and an eighth (0.5 x 0.25) of its bending stiffness.
     The arrays are stored as private read-only copies: `frozen` alone would not stop in-place
     edits of an array shared between environments.
     """
@@ -111,8 +115,7 @@ class ClothMesh:
         rotation = np.array([[c, -s], [s, c]])
         vertices = self.vertices.copy()
         vertices[:, :2] = vertices[:, :2] @ rotation.T + np.asarray(offset_xy, dtype=np.float64)
-        return ClothMesh(self.kind, vertices, self.triangles, self.keypoints, self.spacing, self.bending_scale,
-                         self.young_scale)
+        return dataclasses.replace(self, vertices=vertices)
 
 
 def _grid_mesh(

@@ -38,6 +38,7 @@ SUCCESS_ERROR_M = 0.0125   # the paper's rule: final mean particle error
 SUCCESS_IOU = 0.9
 MASK_RESOLUTION_M = 0.002
 MASK_HALF_EXTENT_M = 0.40
+_DEGENERATE_AREA_M2 = 1e-14   # twice a triangle's area below which it covers nothing seen from above
 
 
 def mean_particle_error(achieved: np.ndarray, reference: np.ndarray) -> float:
@@ -132,6 +133,20 @@ def move_score(before: np.ndarray, achieved: np.ndarray, oracle_after: np.ndarra
                      rule.passes(moved_error, rest_error))
 
 
+def _barycentric(points: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Coordinates (u, v) of 2-D `points` in the triangles (a, b, c), ``p = a + u (b - a) + v (c - a)``, and
+    whether each triangle covers any area (a degenerate one gets u = v = 0 and covers = False). All
+    arguments broadcast against each other, last axis x, y."""
+    e1, e2, d = b - a, c - a, points - a
+    det = e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]
+    covers = np.abs(det) > _DEGENERATE_AREA_M2
+    det = np.where(covers, det, np.inf)
+    u = (d[..., 0] * e2[..., 1] - d[..., 1] * e2[..., 0]) / det
+    v = (e1[..., 0] * d[..., 1] - e1[..., 1] * d[..., 0]) / det
+    return u, v, covers
+
+
 def top_down_mask(vertices: np.ndarray, triangles: np.ndarray,
                   resolution_m: float = MASK_RESOLUTION_M, half_extent_m: float = MASK_HALF_EXTENT_M) -> np.ndarray:
     """Silhouette of the cloth seen from above on a fixed world grid, by rasterising its triangles.
@@ -150,13 +165,9 @@ def top_down_mask(vertices: np.ndarray, triangles: np.ndarray,
         if np.any(hi <= lo):
             continue
         gx, gy = np.meshgrid(centres[lo[0]:hi[0]], centres[lo[1]:hi[1]], indexing="xy")
-        area = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
-        if abs(area) < 1e-14:
-            continue
-        w1 = ((gx - a[0]) * (c[1] - a[1]) - (gy - a[1]) * (c[0] - a[0])) / area
-        w2 = ((b[0] - a[0]) * (gy - a[1]) - (b[1] - a[1]) * (gx - a[0])) / area
-        inside = (w1 >= 0) & (w2 >= 0) & (w1 + w2 <= 1)
-        mask[lo[1]:hi[1], lo[0]:hi[0]] |= inside
+        w1, w2, covers = _barycentric(np.stack([gx, gy], axis=-1), a, b, c)
+        if covers:
+            mask[lo[1]:hi[1], lo[0]:hi[0]] |= (w1 >= 0) & (w2 >= 0) & (w1 + w2 <= 1)
     return mask
 
 
@@ -192,14 +203,9 @@ def layer_penetration(before: np.ndarray, after: np.ndarray, triangles: np.ndarr
     if len(flap) == 0 or len(base) == 0:
         return 0.0
     a, b, c = (after[base[:, k]] for k in range(3))                      # (T, 3) each
-    p = after[flap, None, :2]                                             # (F, 1, 2)
-    e1, e2, d = (b - a)[None, :, :2], (c - a)[None, :, :2], p - a[None, :, :2]
-    det = e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]
-    # A base triangle seen edge-on from above (a crease loop standing up) covers no area: nothing lies above it.
-    covers = np.abs(det) > 1e-12
-    det = np.where(covers, det, 1.0)
-    u = (d[..., 0] * e2[..., 1] - d[..., 1] * e2[..., 0]) / det
-    v = (e1[..., 0] * d[..., 1] - e1[..., 1] * d[..., 0]) / det
+    # (F, T): each flap vertex in each base triangle, seen from above. A base triangle seen edge-on
+    # (a crease loop standing up) covers no area, so nothing lies above it.
+    u, v, covers = _barycentric(after[flap, None, :2], a[None, :, :2], b[None, :, :2], c[None, :, :2])
     inside = covers & (u >= 0) & (v >= 0) & (u + v <= 1)
     surface = a[None, :, 2] + u * (b - a)[None, :, 2] + v * (c - a)[None, :, 2]
     below = inside & (after[flap, None, 2] < surface + min_separation_m)

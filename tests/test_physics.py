@@ -1,9 +1,9 @@
 """Physical sanity of every family's oracle episode, determinism of every registered task, instability.
 
 Bounds (also in the README):
-- no folded layer passes through another: after every move at most 5 % of the flap (measured 0-4 %
-  over 3 instances of each family: a vertex or two near the crease) lies less than one vertex radius
-  above a base vertex it covers; without self-collision it is 25-100 %;
+- no folded layer passes through another: after every move at most 5 % of the flap (measured 0-1 %
+  over 3 instances of each family) lies less than one vertex radius above the surface of the layer
+  beneath, interpolated over that layer's triangles; without self-collision it is 47-93 %;
 - edge strain |l/l0 - 1| stays below 20 % during every carry (measured 2-18 %, the most in a two-handed
   trouser-leg fold, at the held vertices) and 10 % at rest after the episode;
 - nothing sinks through the table: every vertex centre stays above -radius (its sphere touches the top);
@@ -22,7 +22,7 @@ from tasks.families import FAMILY_IDS
 from tasks.fidelity import ideal_fold, silhouette_agreement
 from tasks.metrics import edge_strain, layer_penetration
 from tasks.primitive import InvalidActionError, PickPlace, execute, hands_of
-from tasks.scene import MODES, ClothMaterial, SceneConfig
+from tasks.scene import MODES, ClothMaterial, Scene, SceneConfig
 
 CARRY_STRAIN_BOUND = 0.20
 PENETRATION_BOUND = 0.05
@@ -155,6 +155,28 @@ def test_layer_penetration_interpolates_the_layer_beneath():
     for z, expected in ((0.006, 0.0), (0.002, 1 / 3)):
         after[3, 2] = z            # over the base triangle's interior, 6 mm or 2 mm above it
         assert layer_penetration(before, after, triangles, 0.02, 0.003) == pytest.approx(expected)
+
+
+def test_layer_penetration_ignores_a_base_triangle_seen_edge_on():
+    # A base triangle standing up (a crease loop) has no area seen from above: a flap vertex over its
+    # line is not inside it, and measuring it raises no division warning.
+    triangles = np.array([[0, 1, 2], [3, 4, 5]])
+    before = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.05, 0.0, 0.05],
+                       [0.3, 0.3, 0.0], [0.31, 0.3, 0.0], [0.3, 0.31, 0.0]])
+    after = before.copy()
+    after[3:] = [[0.05, 0.0, 0.001], [0.2, 0.2, 0.001], [0.05, 0.2, 0.001]]
+    with np.errstate(all="raise"):
+        assert layer_penetration(before, after, triangles, 0.02, 0.003) == 0.0
+
+
+def test_the_towel_scene_has_half_the_material_stiffness():
+    # The mesh's young_scale reaches the compiled shell: its in-plane stiffness is half the full one's.
+    env = FoldingEnv(TaskSpec("corner", 0, "seen", "picker"), render_observations=False)
+    env.reset()
+    cloth = env.cloth
+    full = Scene(cloth.vertices, cloth.triangles, "picker", bending_scale=cloth.bending_scale).model
+    np.testing.assert_allclose(env.scene.model.flex_stiffness, 0.5 * full.flex_stiffness, rtol=1e-12)
+    env.close()
 
 
 def test_self_collision_is_what_keeps_layers_apart():
