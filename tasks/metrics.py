@@ -120,12 +120,12 @@ def move_score(before: np.ndarray, achieved: np.ndarray, oracle_after: np.ndarra
     before, achieved, oracle_after = (np.asarray(a, dtype=np.float64) for a in (before, achieved, oracle_after))
     if not before.shape == achieved.shape == oracle_after.shape:
         raise ValueError(f"cloth states differ in shape: {before.shape}, {achieved.shape}, {oracle_after.shape}")
+    if len(keypoints) == 0:
+        raise ValueError("move_score needs the vertices the oracle's move picks (one per hand), got none")
     meant = np.linalg.norm(oracle_after - before, axis=1) > rule.moved_min_m
     error = np.linalg.norm(achieved - oracle_after, axis=1)
     moved_error = float(error[meant].mean()) if meant.any() else 0.0
     rest_error = float(error[~meant].mean()) if (~meant).any() else 0.0
-    if len(keypoints) == 0:
-        raise ValueError("move_score needs the vertices the oracle's move picks (one per hand), got none")
     keypoint_error = float(error[list(keypoints)].max())
     # A move the oracle makes without displacing anything by more than moved_min_m (the half fold's middle
     # step, after its corners) asks only that the cloth end where the oracle's ends: the rest criterion.
