@@ -12,8 +12,11 @@ tells a good fold from a bad one:
 - `mirror`: performs the mirrored sub-task of the same family instead of the instructed one (the
   diagonally opposite corner, the other diagonal pair, the opposite half, the other sleeve or leg). Must
   fail: a policy that ignores the instruction is not folding as told.
-- `offset` (offset_mm): the oracle's pick, placed `offset_mm` away in a random direction. Must fail: a fold
-  3 cm off is a different fold.
+- `offset` (offset_mm): the oracle's pick, placed `offset_mm` farther along the move or short of it (an
+  even draw). Must fail: a fold 3 cm longer or shorter is a different fold. Along the move, because a
+  place off to the side of a hinged flap is one the cloth cannot reach without stretching: a T-shirt
+  sleeve whose tip was put 3 cm up its side seam sprang back to the sleeve fold, the right fold, and a
+  rule that passed it was right to (`direction="random"` still draws any direction).
 
 All but `noop` read the true cloth state (they are the oracle perturbed) and declare themselves
 privileged, which summaries and tables mark.
@@ -118,16 +121,29 @@ class Mirror(Policy):
 class Offset(_SeededProbe):
     name = "offset"
 
-    def __init__(self, offset_mm: float = 30.0):
+    DIRECTIONS = ("along", "random")
+
+    def __init__(self, offset_mm: float = 30.0, direction: str = "along"):
         super().__init__("offset_mm", offset_mm)
+        if direction not in self.DIRECTIONS:
+            raise ValueError(f"direction must be one of {', '.join(self.DIRECTIONS)}, got {direction!r}")
         self.offset_m = offset_mm / 1000.0
+        self.direction = direction
 
     def act(self, observation, env=None) -> PolicyOutput:
-        angle = self._rng.uniform(0.0, 2.0 * np.pi)
-        shift = self.offset_m * np.array([np.cos(angle), np.sin(angle), 0.0])
+        action = env.oracle_action()
+        if self.direction == "along":
+            first = action.first if isinstance(action, TwoHanded) else action
+            travel = (first.place - first.pick)[:2]
+            unit = travel / max(float(np.linalg.norm(travel)), 1e-9)
+            sign = 1.0 if self._rng.random() < 0.5 else -1.0
+            shift = self.offset_m * sign * np.array([unit[0], unit[1], 0.0])
+        else:
+            angle = self._rng.uniform(0.0, 2.0 * np.pi)
+            shift = self.offset_m * np.array([np.cos(angle), np.sin(angle), 0.0])
 
         def shifted(hand: PickPlace) -> PickPlace:   # both hands of a pair by the same shift: the fold moves
             place = hand.place + shift
             place[:2] = np.clip(place[:2], -WORKSPACE_HALF_M, WORKSPACE_HALF_M)
             return PickPlace(hand.pick, place)
-        return PolicyOutput(_each_hand(env.oracle_action(), shifted), done=_is_last_move(env))
+        return PolicyOutput(_each_hand(action, shifted), done=_is_last_move(env))

@@ -76,7 +76,10 @@ def load_policy(name: str, checkpoint: str | None = None, options: Mapping[str, 
         return cls.from_checkpoint(checkpoint, **kwargs)
     if cls.needs_checkpoint:
         raise PolicyLoadError(f"policy {name!r} is a learned policy: it needs --checkpoint PATH")
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ValueError as error:   # an option of the right type but out of range, said by the policy itself
+        raise PolicyLoadError(f"policy {name!r}: {error}") from None
 
 
 def policy_options(name: str) -> dict[str, Any]:

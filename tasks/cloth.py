@@ -57,7 +57,7 @@ CLOTH_KINDS = ("square", "rectangle", "tshirt", "trousers")
 # folded) and the towel's centre is a vertex. 15 x 15 keeps the spacing close to the garments' 0.02 m.
 _TOWEL_VERTICES_PER_SIDE = 15
 _SQUARE_JITTER = 0.3          # of a cell: how far the towel's free vertices move off the grid
-_SQUARE_MESH_SEED = 20261215
+_SQUARE_MESH_SEED = 1          # the pattern chosen among 13 by the corner folds (_symmetric_offsets)
 _SQUARE_BENDING_SCALE = 0.25
 _SQUARE_YOUNG_SCALE = 0.5
 # Vertices aimed at for a garment; cell rounding puts actual counts within about 10 % of this.
@@ -100,6 +100,12 @@ class ClothMesh:
         """(E, 2) int32 unique undirected triangle edges, each row sorted ascending."""
         pairs = self.triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
         return np.unique(np.sort(pairs, axis=1), axis=0).astype(np.int32)
+
+    def outline_vertices(self) -> frozenset[int]:
+        """Vertices on the cloth's outline: the ends of edges that only one triangle uses."""
+        pairs = np.sort(self.triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        edges, uses = np.unique(pairs, axis=0, return_counts=True)
+        return frozenset(int(v) for v in edges[uses == 1].ravel())
 
     def rest_lengths(self) -> np.ndarray:
         """(E,) length in metres of each row of `edges()` in this mesh's positions."""
@@ -189,6 +195,29 @@ def _signed_areas(xy: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     return 0.5 * ((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
 
 
+def _symmetric_offsets(n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n * n, 2) offsets in [-1, 1] for the nodes of an n x n grid (row-major, n odd) that the square's
+    eight symmetries (quarter turns and mirrors) map onto each other, drawn once for one eighth of it.
+
+    One fixed pattern for every towel, so the mesh is the same whatever the instance (only its size
+    changes); a symmetric one, so that every corner, and each diagonal, lies in the same mesh. With a
+    pattern drawn for the whole square, where a fold's crease lay between rows of vertices differed from
+    corner to corner, and one corner in each of the 13 patterns tried sprang back about 12 mm after
+    release in most instances, or went on to its place when it was put 4 mm farther: 3 mm of noise then
+    failed that corner's fold in up to 1 of 8 draws, the other corners in under 1 of 50.
+    """
+    m = (n - 1) // 2
+    canonical = rng.uniform(-1.0, 1.0, size=(m + 1, m + 1, 2))   # [a, b] for 0 <= b <= a, |x| >= |y|
+    canonical[:, 0, 1] = 0.0          # a node on a mid-line is its own mirror image: it moves along it
+    row, col = np.divmod(np.arange(n * n), n)
+    x, y = col - m, row - m
+    a, b = np.maximum(abs(x), abs(y)), np.minimum(abs(x), abs(y))
+    along_x, along_y = canonical[a, b, 0], canonical[a, b, 1]   # offsets along the larger, smaller axis
+    x_major = abs(x) >= abs(y)
+    return np.column_stack([np.sign(x) * np.where(x_major, along_x, along_y),
+                            np.sign(y) * np.where(x_major, along_y, along_x)])
+
+
 def _irregular_between_diagonals(grid: ClothMesh, n: int, h: float) -> ClothMesh:
     """The n x n grid `grid` (row-major nodes) with its interior vertices off the diagonals jittered and
     each quarter between the diagonals triangulated by Delaunay."""
@@ -198,10 +227,8 @@ def _irregular_between_diagonals(grid: ClothMesh, n: int, h: float) -> ClothMesh
     along = col - row                 # 0 on the diagonal bottom-left -> top-right
     across = col + row - (n - 1)      # 0 on the other one
     fixed = (along == 0) | (across == 0) | (row % (n - 1) == 0) | (col % (n - 1) == 0)
-    # One fixed pattern for every towel, so the mesh is the same whatever the instance (only its size
-    # changes). A vertex next to a diagonal is 0.71 cells from it and moves at most 0.42: it stays
-    # in its quarter.
-    offsets = np.random.default_rng(_SQUARE_MESH_SEED).uniform(-1.0, 1.0, size=(n * n, 2)) * _SQUARE_JITTER * h
+    # A vertex next to a diagonal is 0.71 cells from it and moves at most 0.42: it stays in its quarter.
+    offsets = _symmetric_offsets(n, np.random.default_rng(_SQUARE_MESH_SEED)) * _SQUARE_JITTER * h
     xy = grid.vertices[:, :2] + np.where(fixed[:, None], 0.0, offsets)
     xy -= xy.mean(axis=0)
     # Each quarter is a convex triangle, so the Delaunay triangulation of the vertices in or on it

@@ -31,7 +31,7 @@ from tasks.specs import Observation, action_spec, observation_spec, to_action
 STREAMS = {name: index for index, name in enumerate(STREAM_NAMES)}   # a stream's index keys its seeds
 SETTLE_AT_RESET_S = 0.3       # at most this long for the cloth to come to rest on the table before the first observation
 TRAIN_SHIFT_M = 0.02
-PLACE_MARGIN_M = 0.015       # the oracle stops this short of a target it would put a keypoint exactly on
+PLACE_MARGIN_M = 0.015       # the oracle stops this short of a target on the outline it would put a keypoint on
 
 
 @dataclass(frozen=True)
@@ -161,6 +161,7 @@ class FoldingEnv(dm_env.Environment):
         # `plan`: the episode's plan_episode(spec, custom_instructions), when the caller has made it already.
         self.plan = plan_episode(spec, custom_instructions) if plan is None else list(plan)
         self.cloth, self.rotation_deg, self.shift_m = draw_cloth(spec)
+        self._outline = self.cloth.outline_vertices()
         self.reference_states = reference_states
         # False: timesteps carry no observation (None), for rollouts that read only the cloth state, such as
         # the oracle's reference rollout, which never needs its images.
@@ -255,9 +256,12 @@ class FoldingEnv(dm_env.Environment):
         keypoints = self.keypoint_positions()
         pick, target = keypoints[move.pick], keypoints[move.target]
         place = pick + move.gamma * (target - pick)
-        if move.gamma == 1.0:
+        if move.gamma == 1.0 and self.cloth.keypoints[move.target] in self._outline:
             # Onto, not over, the edge: a keypoint put exactly on another edge's keypoint lies on a cliff
-            # (2 mm beyond the stack's corner a towel's flap slid off it and the fold moved 18 mm).
+            # (2 mm beyond the stack's corner a towel's flap slid off it and the fold moved 18 mm). A target
+            # inside the cloth (a T-shirt sleeve's, mirrored across the side seam) has no cliff, and there
+            # the margin did harm: it put the fold line half a cell off the seam's column of vertices, the
+            # crease snapped back to a column, and the sleeve's tip sprang 8-14 mm back after release.
             horizontal = np.linalg.norm((target - pick)[:2])
             if horizontal > 2 * PLACE_MARGIN_M:
                 place[:2] -= PLACE_MARGIN_M * (target - pick)[:2] / horizontal

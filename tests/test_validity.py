@@ -174,6 +174,31 @@ def test_policy_options_are_typed_by_the_constructor():
     assert load_policy("skip", options={"move": "1"}).move == 1
 
 
+@pytest.mark.parametrize("family", ["corner", "half"])
+def test_offset_places_farther_along_the_move_or_short_of_it(family):
+    # half: a two-handed step, both hands shifted by the same amount along the first hand's move
+    env = FoldingEnv(TaskSpec(family, 0, "seen", "picker"), render_observations=False)
+    env.reset()
+    oracle = env.oracle_action()
+    policy = load_policy("offset", options={"offset_mm": "30"})
+    signs = set()
+    for seed in range(8):
+        policy.reset(seed)
+        action = policy.act(None, env).action
+        pairs = [(action, oracle)] if family == "corner" else list(zip(action.hands, oracle.hands))
+        first = pairs[0][1]
+        unit = (first.place - first.pick)[:2] / np.linalg.norm((first.place - first.pick)[:2])
+        for shifted, planned in pairs:
+            assert np.array_equal(shifted.pick, planned.pick)
+            shift = (shifted.place - planned.place)[:2]
+            assert np.linalg.norm(shift) == pytest.approx(0.03)
+            signs.add(round(float(shift @ unit) / 0.03))
+    env.close()
+    assert signs == {-1, 1}
+    with pytest.raises(PolicyLoadError, match="'offset': direction must be one of along, random"):
+        load_policy("offset", options={"direction": "sideways"})
+
+
 def test_unknown_or_malformed_policy_options_are_refused_with_what_is_accepted():
     with pytest.raises(PolicyLoadError, match=r"no option 'sigma'.*sigma_mm \(default 3.0\)"):
         load_policy("noisy-oracle", options={"sigma": "2"})
