@@ -57,7 +57,7 @@ CLOTH_KINDS = ("square", "rectangle", "tshirt", "trousers")
 # folded) and the towel's centre is a vertex. 15 x 15 keeps the spacing close to the garments' 0.02 m.
 _TOWEL_VERTICES_PER_SIDE = 15
 _SQUARE_JITTER = 0.3          # of a cell: how far the towel's free vertices move off the grid
-_SQUARE_MESH_SEED = 1          # the pattern chosen among 13 by the corner folds (_symmetric_offsets)
+_SQUARE_MESH_SEED = 20261215
 _SQUARE_BENDING_SCALE = 0.25
 _SQUARE_YOUNG_SCALE = 0.5
 # Vertices aimed at for a garment; cell rounding puts actual counts within about 10 % of this.
