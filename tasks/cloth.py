@@ -15,7 +15,8 @@ the nearest one: a corner placed 3 cm to the side of its target slid 23-31 mm ba
 fold, which must stay crisp) straight and on the grid, moves every other vertex by up to 0.3 of a cell in a
 fixed pseudo-random pattern and triangulates each quarter between the diagonals by Delaunay. A crease
 elsewhere then costs the same in every direction and position: the same offset corner stays 23-33 mm away
-from the oracle's, and 3 mm of noise moves it 2-5 mm.
+from the oracle's, and 3 mm of noise moves it 2-5 mm. The pattern has the square's eight symmetries
+(`_symmetric_offsets`), so every corner lies in the same mesh.
 
 A crease across flat triangles cannot fold without stretching them, so such a crease stores elastic energy
 that the towel's light weight cannot hold by friction: folded corners slid open after release. Two
@@ -200,11 +201,15 @@ def _symmetric_offsets(n: int, rng: np.random.Generator) -> np.ndarray:
     eight symmetries (quarter turns and mirrors) map onto each other, drawn once for one eighth of it.
 
     One fixed pattern for every towel, so the mesh is the same whatever the instance (only its size
-    changes); a symmetric one, so that every corner, and each diagonal, lies in the same mesh. With a
-    pattern drawn for the whole square, where a fold's crease lay between rows of vertices differed from
-    corner to corner, and one corner in each of the 13 patterns tried sprang back about 12 mm after
-    release in most instances, or went on to its place when it was put 4 mm farther: 3 mm of noise then
-    failed that corner's fold in up to 1 of 8 draws, the other corners in under 1 of 50.
+    changes); a symmetric one, so that every corner, and each diagonal, lies in the same mesh. Drawn for
+    the whole square, the pattern gave each corner its own crease, and in each of 13 patterns tried one
+    corner's fold was bistable: with the pattern of this seed, the oracle's top-right corner sprang
+    12-14 mm back after release, but stayed where it was put 4 mm farther (the fold then differed by
+    12 mm); under 3 mm of noise 13 of the 15 corner moves that failed over 150 episodes were that corner
+    (with pattern 4, all 6 were the bottom-left one). Made symmetric, the same draw puts every corner
+    within 1 mm of its place point, and a place 8 mm off along, against or across the move changes the
+    fold by 4-8 mm (6 instances x 4 corners, arm mode). Other draws made symmetric absorbed offsets (a
+    corner put 3 cm to the side came 11-20 mm back), so this one was kept.
     """
     m = (n - 1) // 2
     canonical = rng.uniform(-1.0, 1.0, size=(m + 1, m + 1, 2))   # [a, b] for 0 <= b <= a, |x| >= |y|

@@ -132,6 +132,31 @@ def test_towel_keeps_its_diagonals_straight_and_nothing_else_on_the_grid() -> No
     np.testing.assert_array_equal(mesh.vertices, square_cloth().vertices)    # one fixed pattern
 
 
+def test_towel_mesh_has_the_square_s_eight_symmetries() -> None:
+    # tasks.cloth._symmetric_offsets: every corner and both diagonals lie in the same mesh, so a corner
+    # fold creases the same way whichever corner it is.
+    from scipy.spatial import cKDTree
+
+    mesh = square_cloth()
+    xy = mesh.vertices[:, :2]
+    triangles = {frozenset(t) for t in mesh.triangles.tolist()}
+    tree = cKDTree(xy)
+    for symmetry in ([[0, -1], [1, 0]], [[-1, 0], [0, 1]], [[0, 1], [1, 0]]):   # quarter turn, mirrors
+        distance, image = tree.query(xy @ np.array(symmetry).T)
+        assert distance.max() < 1e-12
+        assert {frozenset(image[list(t)].tolist()) for t in triangles} == triangles
+
+
+def test_outline_vertices_are_the_boundary_of_the_cut_grid() -> None:
+    mesh = square_cloth()
+    rows, cols = np.divmod(np.arange(225), 15)
+    assert mesh.outline_vertices() == frozenset(np.flatnonzero((rows % 14 == 0) | (cols % 14 == 0)).tolist())
+    for tshirt in meshes("tshirt"):
+        outline = tshirt.outline_vertices()
+        assert tshirt.keypoints["left_sleeve_tip"] in outline and tshirt.keypoints["bottom_left"] in outline
+        assert tshirt.keypoints["left_sleeve_target"] not in outline   # on the body, where no edge is
+
+
 def test_default_towel_matches_reference_settings() -> None:
     mesh = square_cloth()
     assert len(mesh.vertices) == 225 and len(mesh.triangles) == 2 * 14 * 14

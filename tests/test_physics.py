@@ -271,6 +271,24 @@ def test_oracle_sees_a_vertex_pressed_into_the_table_on_the_table_top():
     env.close()
 
 
+def test_the_oracle_stops_short_only_of_a_target_on_the_outline():
+    from tasks.families import PLACE_MARGIN_M, Move
+
+    towel = FoldingEnv(TaskSpec("triangle", 0, "seen", "picker"), render_observations=False)
+    tshirt = FoldingEnv(TaskSpec("tshirt", 0, "seen", "picker"), render_observations=False)
+    for env, move in ((towel, Move("top_left", "bottom_right", 1.0)),
+                      (tshirt, Move("left_sleeve_tip", "left_sleeve_target", 1.0))):
+        env.reset()
+        keypoints = env.keypoint_positions()
+        action = env.action_for(move)
+        short = np.linalg.norm(action.place[:2] - keypoints[move.target][:2])
+        on_outline = env.cloth.keypoints[move.target] in env.cloth.outline_vertices()
+        # A towel corner put on the opposite corner is on a cliff; a sleeve's target, on the body, is not.
+        assert short == pytest.approx(PLACE_MARGIN_M if on_outline else 0.0, abs=1e-9)
+        assert on_outline == (env is towel)
+        env.close()
+
+
 # ---------------------------------------------------------------------------------------------------
 # Fold fidelity: the oracle's folds against the ideal (paper) folds of the flat mesh (tasks.fidelity)
 # ---------------------------------------------------------------------------------------------------
