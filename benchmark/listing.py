@@ -21,7 +21,7 @@ def describe() -> dict:
             "rotation_deg": list(family.rotation_deg),
             # One entry per environment step: a two-handed step lists both hands' moves.
             "subtasks": [{"id": s.id, "role": s.role,
-                          "steps": [[m.describe() for m in step] for step in s.steps]}
+                          "steps": [[[m.pick, m.target, m.gamma] for m in step] for step in s.steps]}
                          for s in subtasks.values()],
             "instructions": {split: len(instructions.instruction_set(family_id, split)) for split in SPLITS},
         })

@@ -49,7 +49,7 @@ PROBES: tuple[Probe, ...] = (
     Probe("noop", (), 20, None, 0.02),
     Probe("skip", (), 20, None, 0.02),
     Probe("mirror", (), 20, None, 0.02),
-    Probe("offset", (("offset_mm", "30"),), 20, None, 0.10),
+    Probe("offset", (("offset_mm", "30"), ("direction", "along")), 20, None, 0.10),
 )
 
 

@@ -31,6 +31,7 @@ from tasks.specs import Observation, action_spec, observation_spec, to_action
 STREAMS = {name: index for index, name in enumerate(STREAM_NAMES)}   # a stream's index keys its seeds
 SETTLE_AT_RESET_S = 0.3       # at most this long for the cloth to come to rest on the table before the first observation
 TRAIN_SHIFT_M = 0.02
+PLACE_MARGIN_M = 0.015       # the oracle stops this short of a target on the outline it would put a keypoint on
 
 
 @dataclass(frozen=True)
@@ -262,8 +263,8 @@ class FoldingEnv(dm_env.Environment):
             # the margin did harm: it put the fold line half a cell off the seam's column of vertices, the
             # crease snapped back to a column, and the sleeve's tip sprang 8-14 mm back after release.
             horizontal = np.linalg.norm((target - pick)[:2])
-            if horizontal > 2 * move.margin_m:
-                place[:2] -= move.margin_m * (target - pick)[:2] / horizontal
+            if horizontal > 2 * PLACE_MARGIN_M:
+                place[:2] -= PLACE_MARGIN_M * (target - pick)[:2] / horizontal
         place[2] = target[2]
         # A vertex pressed into the soft table contact can sit a fraction of a millimetre below z = 0:
         # the oracle, like a camera, sees it on the table top.

@@ -25,27 +25,12 @@ from tasks.names import CORNERS, FAMILY_IDS, OPPOSITE_CORNER, POLICY_ROLE, SPLIT
 UNSEEN_TRIANGLE_PAIR = frozenset({"top_right", "bottom_right"})
 
 
-#: How far short of a target on the cloth's outline the oracle stops when it would put a keypoint exactly
-#: on it (gamma 1): such a place lies on a cliff edge (tasks.env.FoldingEnv.action_for).
-PLACE_MARGIN_M = 0.015
-#: A trouser leg laid onto the other leg springs outward after release, driven by its crease, by 9-35 mm
-#: (hem corner): from 15 mm short it reached the other leg's edge and either stayed on it or slid over,
-#: so that 7 mm of noise changed the fold by 9-21 mm (instances 1, 32, 36); from 35 mm short, 2-10 mm.
-LEG_FOLD_MARGIN_M = 0.035
-
-
 @dataclass(frozen=True)
 class Move:
-    """One pick-and-place of the oracle: keypoint `pick` goes a fraction `gamma` of the way to `target`,
-    stopping `margin_m` short of a target on the outline that it would reach exactly (gamma 1)."""
+    """One pick-and-place of the oracle: keypoint `pick` goes a fraction `gamma` of the way to `target`."""
     pick: str
     target: str
     gamma: float
-    margin_m: float = PLACE_MARGIN_M
-
-    def describe(self) -> list:
-        """What identifies the move in reference keys and listings."""
-        return [self.pick, self.target, self.gamma, self.margin_m]
 
 
 @dataclass(frozen=True)
@@ -170,11 +155,9 @@ def _trousers_family() -> Family:
     # a gripper coming from above grasps the top layer.
     subtasks = {
         "left_fold": SubTask("left_fold", "seen", (
-            Move("waist_left", "waist_right", 1.0, LEG_FOLD_MARGIN_M),
-            Move("left_hem_outer", "right_hem_outer", 1.0, LEG_FOLD_MARGIN_M)), two_handed=True),
+            Move("waist_left", "waist_right", 1.0), Move("left_hem_outer", "right_hem_outer", 1.0)), two_handed=True),
         "right_fold": SubTask("right_fold", "unseen", (
-            Move("waist_right", "waist_left", 1.0, LEG_FOLD_MARGIN_M),
-            Move("right_hem_outer", "left_hem_outer", 1.0, LEG_FOLD_MARGIN_M)), two_handed=True),
+            Move("waist_right", "waist_left", 1.0), Move("right_hem_outer", "left_hem_outer", 1.0)), two_handed=True),
         "waist_to_hem__left": SubTask("waist_to_hem", "oracle", (
             Move("waist_left", "left_hem_outer", 1.0), Move("waist_centre", "left_hem_inner", 1.0)), two_handed=True),
         "waist_to_hem__right": SubTask("waist_to_hem", "oracle", (

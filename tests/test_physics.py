@@ -272,7 +272,8 @@ def test_oracle_sees_a_vertex_pressed_into_the_table_on_the_table_top():
 
 
 def test_the_oracle_stops_short_only_of_a_target_on_the_outline():
-    from tasks.families import PLACE_MARGIN_M, Move
+    from tasks.env import PLACE_MARGIN_M
+    from tasks.families import Move
 
     towel = FoldingEnv(TaskSpec("triangle", 0, "seen", "picker"), render_observations=False)
     tshirt = FoldingEnv(TaskSpec("tshirt", 0, "seen", "picker"), render_observations=False)

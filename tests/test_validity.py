@@ -220,7 +220,7 @@ def test_bench_validate_writes_its_table_and_rebuilds_it_without_simulating(tmp_
               "--workers", "1", "--runs-root", str(tmp_path / "runs")]
     main([*common, "--out", str(tmp_path / "first")])
     first = (tmp_path / "first" / "validity.md").read_text(encoding="utf-8")
-    for probe in ("noisy-oracle sigma_mm=1.5", "noisy-oracle sigma_mm=3", "noop", "skip", "mirror", "offset offset_mm=30"):
+    for probe in ("noisy-oracle sigma_mm=1.5", "noisy-oracle sigma_mm=3", "noop", "skip", "mirror", "offset offset_mm=30 direction=along"):
         assert f"| {probe} |" in first
     assert "this command " in first and " min." in first
     capsys.readouterr()

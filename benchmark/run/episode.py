@@ -53,7 +53,7 @@ def reference_key(spec: TaskSpec, plan: Sequence[PlannedStep]) -> str:
     executed, not on who executes them, so splits with the same sub-task sequence share one reference.
     The moves are hashed because sub-task ids alone are not unique (the trousers' two waist-to-hem folds).
     """
-    moves = [[p.subtask.id, [m.describe() for m in p.moves]] for p in plan]
+    moves = [[p.subtask.id, [[m.pick, m.target, m.gamma] for m in p.moves]] for p in plan]
     digest = hashlib.sha256(json.dumps(moves).encode()).hexdigest()[:12]
     subtasks = "+".join(dict.fromkeys(p.subtask.id for p in plan))
     return f"{spec.family}/{spec.instance}/{spec.seed}/{spec.stream}/{spec.mode}/{subtasks}/{digest}"
