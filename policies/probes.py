@@ -132,13 +132,14 @@ class Offset(_SeededProbe):
 
     def act(self, observation, env=None) -> PolicyOutput:
         action = env.oracle_action()
-        if self.direction == "along":
-            first = action.first if isinstance(action, TwoHanded) else action
-            travel = (first.place - first.pick)[:2]
-            unit = travel / max(float(np.linalg.norm(travel)), 1e-9)
+        first = action.first if isinstance(action, TwoHanded) else action
+        travel = (first.place - first.pick)[:2]
+        if self.direction == "along" and np.linalg.norm(travel) > 1e-3:
+            # Both hands of a pair along the first hand's move (the pairs of every family move in parallel).
+            unit = travel / np.linalg.norm(travel)
             sign = 1.0 if self._rng.random() < 0.5 else -1.0
             shift = self.offset_m * sign * np.array([unit[0], unit[1], 0.0])
-        else:
+        else:   # "random", or a move of under a millimetre, which has no direction to be off along
             angle = self._rng.uniform(0.0, 2.0 * np.pi)
             shift = self.offset_m * np.array([np.cos(angle), np.sin(angle), 0.0])
 

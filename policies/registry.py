@@ -78,8 +78,10 @@ def load_policy(name: str, checkpoint: str | None = None, options: Mapping[str, 
         raise PolicyLoadError(f"policy {name!r} is a learned policy: it needs --checkpoint PATH")
     try:
         return cls(**kwargs)
+    except PolicyLoadError:
+        raise
     except ValueError as error:   # an option of the right type but out of range, said by the policy itself
-        raise PolicyLoadError(f"policy {name!r}: {error}") from None
+        raise PolicyLoadError(f"policy {name!r}: {error}") from error
 
 
 def policy_options(name: str) -> dict[str, Any]:

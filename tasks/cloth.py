@@ -11,7 +11,8 @@ The square towel is the exception. A regular grid has straight lines of edges al
 crease along such a line is much cheaper in bending than one across triangles, so a corner fold snapped to
 the nearest one: a corner placed 3 cm to the side of its target slid 23-31 mm back after release, to within
 1 mm of where the oracle's corner lay, and 3 mm of noise left it within 1 mm too (8 placement directions x
-3 instances, arm mode). So the towel keeps its boundary and its two diagonals (the creases of the triangle
+3 instances, arm mode; the numbers in this paragraph and the next were measured on the pattern before it
+was made symmetric). So the towel keeps its boundary and its two diagonals (the creases of the triangle
 fold, which must stay crisp) straight and on the grid, moves every other vertex by up to 0.3 of a cell in a
 fixed pseudo-random pattern and triangulates each quarter between the diagonals by Delaunay. A crease
 elsewhere then costs the same in every direction and position: the same offset corner stays 23-33 mm away
@@ -99,14 +100,18 @@ class ClothMesh:
 
     def edges(self) -> np.ndarray:
         """(E, 2) int32 unique undirected triangle edges, each row sorted ascending."""
-        pairs = self.triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-        return np.unique(np.sort(pairs, axis=1), axis=0).astype(np.int32)
+        return self._edge_uses()[0]
 
     def outline_vertices(self) -> frozenset[int]:
         """Vertices on the cloth's outline: the ends of edges that only one triangle uses."""
+        edges, uses = self._edge_uses()
+        return frozenset(int(v) for v in edges[uses == 1].ravel())
+
+    def _edge_uses(self) -> tuple[np.ndarray, np.ndarray]:
+        """`edges()` and how many triangles use each."""
         pairs = np.sort(self.triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
         edges, uses = np.unique(pairs, axis=0, return_counts=True)
-        return frozenset(int(v) for v in edges[uses == 1].ravel())
+        return edges.astype(np.int32), uses
 
     def rest_lengths(self) -> np.ndarray:
         """(E,) length in metres of each row of `edges()` in this mesh's positions."""
@@ -198,27 +203,29 @@ def _signed_areas(xy: np.ndarray, triangles: np.ndarray) -> np.ndarray:
 
 def _symmetric_offsets(n: int, rng: np.random.Generator) -> np.ndarray:
     """(n * n, 2) offsets in [-1, 1] for the nodes of an n x n grid (row-major, n odd) that the square's
-    eight symmetries (quarter turns and mirrors) map onto each other, drawn once for one eighth of it.
+    eight symmetries (quarter turns and mirrors) map onto each other, drawn for one eighth of it.
 
     One fixed pattern for every towel, so the mesh is the same whatever the instance (only its size
     changes); a symmetric one, so that every corner, and each diagonal, lies in the same mesh. Drawn for
     the whole square, the pattern gave each corner its own crease, and in each of 13 patterns tried one
-    corner's fold was bistable: with the pattern of this seed, the oracle's top-right corner sprang
+    corner's fold was bistable: with this seed's whole-square pattern, the oracle's top-right corner sprang
     12-14 mm back after release, but stayed where it was put 4 mm farther (the fold then differed by
     12 mm); under 3 mm of noise 13 of the 15 corner moves that failed over 150 episodes were that corner
-    (with pattern 4, all 6 were the bottom-left one). Made symmetric, the same draw puts every corner
+    (with pattern 4, all 6 were the bottom-left one). Made symmetric, the same seed puts every corner
     within 1 mm of its place point, and a place 8 mm off along, against or across the move changes the
-    fold by 4-8 mm (6 instances x 4 corners, arm mode). Other draws made symmetric absorbed offsets (a
+    fold by 4-8 mm (6 instances x 4 corners, arm mode). Other seeds made symmetric absorbed offsets (a
     corner put 3 cm to the side came 11-20 mm back), so this one was kept.
     """
+    if n % 2 == 0:
+        raise ValueError(f"a symmetric pattern needs an odd number of nodes per side (a centre node), got {n}")
     m = (n - 1) // 2
-    canonical = rng.uniform(-1.0, 1.0, size=(m + 1, m + 1, 2))   # [a, b] for 0 <= b <= a, |x| >= |y|
-    canonical[:, 0, 1] = 0.0          # a node on a mid-line is its own mirror image: it moves along it
+    canonical = rng.uniform(-1.0, 1.0, size=(m + 1, m + 1, 2))   # [a, b], used for 0 <= b <= a
     row, col = np.divmod(np.arange(n * n), n)
     x, y = col - m, row - m
     a, b = np.maximum(abs(x), abs(y)), np.minimum(abs(x), abs(y))
     along_x, along_y = canonical[a, b, 0], canonical[a, b, 1]   # offsets along the larger, smaller axis
     x_major = abs(x) >= abs(y)
+    # np.sign(0) == 0: a node on a mid-line is its own mirror image, so it moves only along that line.
     return np.column_stack([np.sign(x) * np.where(x_major, along_x, along_y),
                             np.sign(y) * np.where(x_major, along_y, along_x)])
 

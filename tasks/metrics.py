@@ -18,7 +18,8 @@ How far each picked keypoint ends from the oracle's is recorded with every move 
 is not part of the rule. A bound on it (20 mm, rule v2) was tried over the full protocol of probes and
 rejected: it failed noisy-oracle moves whose flap corner, laid on the edge of the layer beneath, tipped
 over that edge or not (the keypoint 21-47 mm off, the flap's mean 3-9 mm), and on the irregular towel it
-rejected no more 30 mm offsets than the mean over the moved part does (10 against 12 of 300 episodes).
+rejected no more 30 mm offsets (then in random directions, commit bd550cd) than the mean over the moved
+part does (10 against 12 of 300 episodes).
 
 ``paper`` (the paper's rule, kept so our numbers compare with its tables): the mean distance between
 corresponding vertices of the FINAL cloth and of the oracle's own rollout from the same initial state is

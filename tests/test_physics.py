@@ -127,7 +127,7 @@ def test_picked_keypoint_reaches_its_target(oracle_episode):
 def test_a_corner_placed_to_the_side_stays_where_it_was_placed(side):
     # On the regular grid a corner placed 3 cm to the side of its target slid back to within 1.3 mm of the
     # oracle's corner (the crease snapped to a straight line of edges), so no rule could fail the fold.
-    # Measured on the irregular towel (arm mode, instance 1): 1-5 mm from its place, 27-31 mm from the oracle's.
+    # Measured on the symmetric irregular towel (arm mode, instance 1): 0.3-0.4 mm from its place, 30 mm from the oracle's.
     env = FoldingEnv(TaskSpec("corner", 1, "seen", "arm"), render_observations=False)
     env.reset()
     action = env.oracle_action()

@@ -191,7 +191,7 @@ def test_offset_places_farther_along_the_move_or_short_of_it(family):
         for shifted, planned in pairs:
             assert np.array_equal(shifted.pick, planned.pick)
             shift = (shifted.place - planned.place)[:2]
-            assert np.linalg.norm(shift) == pytest.approx(0.03)
+            assert abs(float(shift @ unit)) == pytest.approx(0.03)   # all of it along the move
             signs.add(round(float(shift @ unit) / 0.03))
     env.close()
     assert signs == {-1, 1}
