@@ -91,7 +91,9 @@ def test_sub_pixel_noise_passes(name, references):
     record = _episode(name, "noisy-oracle", references, sigma_mm=1.5)
     assert record["failure_reason"] is None
     assert record["success"], record["move_scores"]
-    assert all(m["counterfactual"] == "branch" for m in record["move_scores"])
+    # The first policy move starts where the reference is (only oracle moves before it); the later ones
+    # start from the noisy cloth and are branched.
+    assert [m["counterfactual"] for m in record["move_scores"]] == ["reference"] + ["branch"] * (len(record["move_scores"]) - 1)
 
 
 @pytest.mark.slow
@@ -121,6 +123,21 @@ def test_wrong_folds_fail(probe, options, references):
 # ---------------------------------------------------------------------------------------------------
 # The branch the rule stands on
 # ---------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("spec", [TaskSpec("corner", 2, "unseen-tasks", "picker"), TaskSpec("half", 1, "seen", "arm"),
+                                  TaskSpec("trousers", 0, "seen", "arm")])
+def test_on_the_oracle_s_path_the_branch_is_the_reference_s_next_state(spec):
+    # benchmark.run.episode reads the oracle's move from the reference, without branching, while every
+    # earlier move of the episode was the oracle's own: that must be what the branch would give, bit for bit.
+    reference = compute_reference(spec)
+    env = FoldingEnv(spec, render_observations=True)   # as episodes run: observations rendered
+    env.reset()
+    while env.actor() == "oracle":
+        env.step(env.oracle_action())
+    branched, failure = env.oracle_branch(env.save_state(), env.current().moves)
+    assert failure is None and branched.tobytes() == reference.states[env.step_index].tobytes()
+    env.close()
+
+
 @pytest.mark.parametrize("family, mode", [("corner", "picker"), ("corner", "arm"), ("half", "arm")])
 def test_oracle_branch_is_the_move_itself_and_leaves_no_trace(family, mode):
     # half: a two-handed first step, so both arms' IK warm starts must be saved and restored

@@ -3,7 +3,8 @@
 Scoring (the rules are defined, with their thresholds, in tasks/metrics.py):
 
     success       = policy_acted and no failure and every policy move passes MOVE_RULE, each judged against
-                    the oracle's move run on a branch from the very state the policy acted on
+                    the oracle's move run on a branch from the very state the policy acted on (read from
+                    the reference instead while every earlier move was the oracle's own action)
     paper_success = policy_acted and no failure and PAPER_RULE passes the final mean particle error vs the
                     oracle's full rollout (the paper's rule)
     iou_success   = policy_acted and no failure and IOU_RULE passes the final top-down mask IoU vs that rollout
@@ -120,6 +121,9 @@ class _Episode:
         self.actions: list[dict] = []
         self.move_scores: list[dict] = []   # one score per move the policy executed
         self.failure: tuple[str, str, str] | None = None   # (kind, reason, category)
+        # True while every move so far was the oracle's own action: the cloth is then, bit for bit, where
+        # the reference rollout has it, and the oracle's next move from here is the reference's next state.
+        self.on_reference_path = True
         self.policy_steps = 0
         self.policy_wall_s = 0.0
         self.record: dict[str, Any] = {
@@ -237,12 +241,13 @@ class _Branch:
     """The state a policy move starts from, so that the move can be scored against the oracle's move from
     that very state (run on a branch of the simulation afterwards)."""
 
-    def __init__(self, env: FoldingEnv):
+    def __init__(self, env: FoldingEnv, on_reference_path: bool):
         self.state = env.save_state()
         self.before = env.cloth_positions()
         self.planned = env.current()
         self.oracle_action = env.oracle_action()
         self.planned_step = env.step_index
+        self.on_reference_path = on_reference_path
 
 
 def _one_move(env: FoldingEnv, policy: Policy, timestep, episode: _Episode):
@@ -251,7 +256,7 @@ def _one_move(env: FoldingEnv, policy: Policy, timestep, episode: _Episode):
     if env.actor() == "oracle":
         action = env.oracle_action()
     else:
-        branch = _Branch(env)
+        branch = _Branch(env, episode.on_reference_path)
         episode.policy_steps += 1
         tic = time.perf_counter()
         try:
@@ -279,6 +284,7 @@ def _one_move(env: FoldingEnv, policy: Policy, timestep, episode: _Episode):
     episode.add_move(env, done, policy_wall)
     if branch is not None:
         _score_move(env, episode, branch, action)
+        episode.on_reference_path &= _same_action(action, branch.oracle_action)
     return next_timestep
 
 
@@ -299,6 +305,10 @@ def _score_move(env: FoldingEnv, episode: _Episode, branch: _Branch, action: Act
     if _same_action(action, branch.oracle_action):
         # The simulator is deterministic (tested): the same action from the same state gives this state.
         oracle_after, failure, how = achieved, None, "identical action"
+    elif branch.on_reference_path:
+        # Every earlier move was the oracle's own, so this state is the reference's, and the oracle's move
+        # from it is the reference's next state (tested against the branch): no need to simulate it again.
+        oracle_after, failure, how = episode.reference.states[branch.planned_step], None, "reference"
     else:
         oracle_after, failure = env.oracle_branch(branch.state, branch.planned.moves)
         how = "branch"
