@@ -16,7 +16,7 @@ was made symmetric). So the towel keeps its boundary and its two diagonals (the 
 fold, which must stay crisp) straight and on the grid, moves every other vertex by up to 0.3 of a cell in a
 fixed pseudo-random pattern and triangulates each quarter between the diagonals by Delaunay. A crease
 elsewhere then costs the same in every direction and position: the same offset corner stays 23-33 mm away
-from the oracle's, and 3 mm of noise moves it 2-5 mm. The pattern has the square's eight symmetries
+from the oracle's, and 3 mm of noise moves it 2-5 mm. The pattern is the same after a quarter turn
 (`_symmetric_offsets`), so every corner lies in the same mesh.
 
 A crease across flat triangles cannot fold without stretching them, so such a crease stores elastic energy
@@ -202,32 +202,38 @@ def _signed_areas(xy: np.ndarray, triangles: np.ndarray) -> np.ndarray:
 
 
 def _symmetric_offsets(n: int, rng: np.random.Generator) -> np.ndarray:
-    """(n * n, 2) offsets in [-1, 1] for the nodes of an n x n grid (row-major, n odd) that the square's
-    eight symmetries (quarter turns and mirrors) map onto each other, drawn for one eighth of it.
+    """(n * n, 2) offsets in [-1, 1] for the nodes of an n x n grid (row-major, n odd) that quarter turns
+    about the centre map onto each other, drawn for one quadrant of it.
 
     One fixed pattern for every towel, so the mesh is the same whatever the instance (only its size
-    changes); a symmetric one, so that every corner, and each diagonal, lies in the same mesh. Drawn for
-    the whole square, the pattern gave each corner its own crease, and in each of 13 patterns tried one
-    corner's fold was bistable: with this seed's whole-square pattern, the oracle's top-right corner sprang
-    12-14 mm back after release, but stayed where it was put 4 mm farther (the fold then differed by
-    12 mm); under 3 mm of noise 13 of the 15 corner moves that failed over 150 episodes were that corner
-    (with pattern 4, all 6 were the bottom-left one). Made symmetric, the same seed puts every corner
-    within 1 mm of its place point, and a place 8 mm off along, against or across the move changes the
-    fold by 4-8 mm (6 instances x 4 corners, arm mode). Other seeds made symmetric absorbed offsets (a
-    corner put 3 cm to the side came 11-20 mm back), so this one was kept.
+    changes); one that looks the same from every corner, so that every corner folds in the same mesh.
+    Drawn for the whole square, the pattern gave each corner a crease of its own, and in each of 13
+    patterns tried one corner's fold was bistable: with this seed's whole-square pattern the oracle's
+    top-right corner sprang 12-14 mm back after release, but stayed where it was put 4 mm farther (the
+    fold then differed by 12 mm); under 3 mm of noise 13 of the 15 corner moves that failed over 150
+    episodes were that corner (with pattern 4, all 6 were the bottom-left one). Quarter turns only, no
+    mirrors: a mesh mirror-symmetric about a diagonal lays the triangle fold's flap vertex over vertex on
+    the layer beneath, and 1.5 mm of noise then failed 3 of 60 second diagonal folds (none before).
     """
     if n % 2 == 0:
         raise ValueError(f"a symmetric pattern needs an odd number of nodes per side (a centre node), got {n}")
     m = (n - 1) // 2
-    canonical = rng.uniform(-1.0, 1.0, size=(m + 1, m + 1, 2))   # [a, b], used for 0 <= b <= a
+    canonical = rng.uniform(-1.0, 1.0, size=(m + 1, m + 1, 2))   # [x, y] of the quadrant x > 0, y >= 0
     row, col = np.divmod(np.arange(n * n), n)
     x, y = col - m, row - m
-    a, b = np.maximum(abs(x), abs(y)), np.minimum(abs(x), abs(y))
-    along_x, along_y = canonical[a, b, 0], canonical[a, b, 1]   # offsets along the larger, smaller axis
-    x_major = abs(x) >= abs(y)
-    # np.sign(0) == 0: a node on a mid-line is its own mirror image, so it moves only along that line.
-    return np.column_stack([np.sign(x) * np.where(x_major, along_x, along_y),
-                            np.sign(y) * np.where(x_major, along_y, along_x)])
+    offsets = np.zeros((n * n, 2))
+    for turns in range(4):
+        # The nodes that `turns` quarter turns bring from the canonical quadrant: un-turn them to find
+        # their canonical node, and turn that node's offset with them.
+        u, v = x, y
+        for _ in range(turns):
+            u, v = v, -u          # a quarter turn clockwise: the inverse of (u, v) -> (-v, u)
+        here = (u > 0) & (v >= 0)
+        offset = canonical[u[here], v[here]]
+        for _ in range(turns):
+            offset = np.column_stack([-offset[:, 1], offset[:, 0]])   # a quarter turn anticlockwise
+        offsets[here] = offset
+    return offsets
 
 
 def _irregular_between_diagonals(grid: ClothMesh, n: int, h: float) -> ClothMesh:

@@ -132,19 +132,22 @@ def test_towel_keeps_its_diagonals_straight_and_nothing_else_on_the_grid() -> No
     np.testing.assert_array_equal(mesh.vertices, square_cloth().vertices)    # one fixed pattern
 
 
-def test_towel_mesh_has_the_square_s_eight_symmetries() -> None:
-    # tasks.cloth._symmetric_offsets: every corner and both diagonals lie in the same mesh, so a corner
-    # fold creases the same way whichever corner it is.
+def test_towel_mesh_is_the_same_after_a_quarter_turn_but_not_mirrored() -> None:
+    # tasks.cloth._symmetric_offsets: every corner lies in the same mesh, so a corner fold creases the
+    # same way whichever corner it is; no mirror symmetry about a diagonal, which would lay the triangle
+    # fold's flap vertex over vertex on the layer beneath.
     from scipy.spatial import cKDTree
 
     mesh = square_cloth()
     xy = mesh.vertices[:, :2]
     triangles = {frozenset(t) for t in mesh.triangles.tolist()}
     tree = cKDTree(xy)
-    for symmetry in ([[0, -1], [1, 0]], [[-1, 0], [0, 1]], [[0, 1], [1, 0]]):   # quarter turn, mirrors
-        distance, image = tree.query(xy @ np.array(symmetry).T)
-        assert distance.max() < 1e-12
-        assert {frozenset(image[list(t)].tolist()) for t in triangles} == triangles
+    distance, image = tree.query(xy @ np.array([[0, -1], [1, 0]]).T)
+    assert distance.max() < 1e-12
+    assert {frozenset(image[list(t)].tolist()) for t in triangles} == triangles
+    for mirror in ([[0, 1], [1, 0]], [[0, -1], [-1, 0]]):   # the two diagonals
+        distance, _ = tree.query(xy @ np.array(mirror).T)
+        assert np.median(distance) > 0.05 * mesh.spacing
 
 
 def test_outline_vertices_are_the_boundary_of_the_cut_grid() -> None:
