@@ -97,6 +97,21 @@ def test_sub_pixel_noise_passes(name, references):
 
 
 @pytest.mark.slow
+def test_reading_the_reference_scores_what_branching_would(references, monkeypatch):
+    import benchmark.run.episode as episode_module
+
+    read = _episode("corner-seen", "noisy-oracle", references, sigma_mm=3)
+    branch_init = episode_module._Branch.__init__
+    monkeypatch.setattr(episode_module._Branch, "__init__", lambda self, env, on_path: branch_init(self, env, False))
+    branched = _episode("corner-seen", "noisy-oracle", references, sigma_mm=3)
+    scores = lambda record: [(m["step"], m["moved_error_m"], m["rest_error_m"], m["keypoint_error_m"], m["success"])
+                             for m in record["move_scores"]]
+    assert read["move_scores"][0]["counterfactual"] == "reference"
+    assert all(m["counterfactual"] == "branch" for m in branched["move_scores"])
+    assert scores(read) == scores(branched)
+
+
+@pytest.mark.slow
 def test_the_oracle_passes_without_branching(references):
     record = _episode("corner-seen", "oracle", references)
     assert record["success"] and record["paper_success"]
