@@ -101,8 +101,12 @@ def test_reading_the_reference_scores_what_branching_would(references, monkeypat
     import benchmark.run.episode as episode_module
 
     read = _episode("corner-seen", "noisy-oracle", references, sigma_mm=3)
-    branch_init = episode_module._Branch.__init__
-    monkeypatch.setattr(episode_module._Branch, "__init__", lambda self, env, on_path: branch_init(self, env, False))
+    episode_init = episode_module._Episode.__init__
+
+    def off_the_path(self, *args):   # as if an earlier move had differed: every move is branched
+        episode_init(self, *args)
+        self.on_reference_path = False
+    monkeypatch.setattr(episode_module._Episode, "__init__", off_the_path)
     branched = _episode("corner-seen", "noisy-oracle", references, sigma_mm=3)
     scores = lambda record: [(m["step"], m["moved_error_m"], m["rest_error_m"], m["keypoint_error_m"], m["success"])
                              for m in record["move_scores"]]

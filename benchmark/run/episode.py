@@ -241,13 +241,12 @@ class _Branch:
     """The state a policy move starts from, so that the move can be scored against the oracle's move from
     that very state (run on a branch of the simulation afterwards)."""
 
-    def __init__(self, env: FoldingEnv, on_reference_path: bool):
+    def __init__(self, env: FoldingEnv):
         self.state = env.save_state()
         self.before = env.cloth_positions()
         self.planned = env.current()
         self.oracle_action = env.oracle_action()
         self.planned_step = env.step_index
-        self.on_reference_path = on_reference_path
 
 
 def _one_move(env: FoldingEnv, policy: Policy, timestep, episode: _Episode):
@@ -256,7 +255,7 @@ def _one_move(env: FoldingEnv, policy: Policy, timestep, episode: _Episode):
     if env.actor() == "oracle":
         action = env.oracle_action()
     else:
-        branch = _Branch(env, episode.on_reference_path)
+        branch = _Branch(env)
         episode.policy_steps += 1
         tic = time.perf_counter()
         try:
@@ -283,8 +282,8 @@ def _one_move(env: FoldingEnv, policy: Policy, timestep, episode: _Episode):
         return next_timestep
     episode.add_move(env, done, policy_wall)
     if branch is not None:
-        _score_move(env, episode, branch, action)
-        episode.on_reference_path &= _same_action(action, branch.oracle_action)
+        identical = _score_move(env, episode, branch, action)
+        episode.on_reference_path &= identical
     return next_timestep
 
 
@@ -300,12 +299,14 @@ def _same_action(a: Action, b: Action) -> bool:
         for x, y in zip(a_hands, b_hands))
 
 
-def _score_move(env: FoldingEnv, episode: _Episode, branch: _Branch, action: Action) -> None:
+def _score_move(env: FoldingEnv, episode: _Episode, branch: _Branch, action: Action) -> bool:
+    """Scores the policy's move on `episode`; True when its action was the oracle's own."""
     achieved = env.cloth_positions()
-    if _same_action(action, branch.oracle_action):
+    identical = _same_action(action, branch.oracle_action)
+    if identical:
         # The simulator is deterministic (tested): the same action from the same state gives this state.
         oracle_after, failure, how = achieved, None, "identical action"
-    elif branch.on_reference_path:
+    elif episode.on_reference_path:
         # Every earlier move was the oracle's own, so this state is the reference's, and the oracle's move
         # from it is the reference's next state (tested against the branch): no need to simulate it again.
         oracle_after, failure, how = episode.reference.states[branch.planned_step], None, "reference"
@@ -325,6 +326,7 @@ def _score_move(env: FoldingEnv, episode: _Episode, branch: _Branch, action: Act
         entry.update(moved_vertices=score.moved_vertices, moved_error_m=score.moved_error_m,
                      rest_error_m=score.rest_error_m, keypoint_error_m=score.keypoint_error_m, success=score.success)
     episode.move_scores.append(entry)
+    return identical
 
 
 def _write_gif(path: Path, frames: list[np.ndarray]) -> None:
