@@ -150,14 +150,14 @@ class FoldingEnv(dm_env.Environment):
     """One task instance. `reset` builds the scene; `step` executes one pick-and-place."""
 
     def __init__(self, spec: TaskSpec, scene_config: SceneConfig = SceneConfig(),
-                 primitive_config: PrimitiveConfig = PrimitiveConfig(),
+                 primitive_config: PrimitiveConfig | None = None,
                  custom_instructions: tuple[instruction_sets.Instruction, ...] | None = None,
                  reference_states: list[np.ndarray] | None = None, plan: Sequence[PlannedStep] | None = None,
                  render_observations: bool = True):
         self.spec = spec
         self.family = get_family(spec.family)
         self.scene_config = scene_config
-        self.primitive_config = primitive_config
+        self.primitive_config = self.family.primitive if primitive_config is None else primitive_config
         # `plan`: the episode's plan_episode(spec, custom_instructions), when the caller has made it already.
         self.plan = plan_episode(spec, custom_instructions) if plan is None else list(plan)
         self.cloth, self.rotation_deg, self.shift_m = draw_cloth(spec)

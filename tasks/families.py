@@ -20,6 +20,7 @@ from typing import Callable
 import numpy as np
 
 from tasks.names import CORNERS, FAMILY_IDS, OPPOSITE_CORNER, POLICY_ROLE, SPLITS, check_name
+from tasks.primitive import PrimitiveConfig
 
 #: The triangle family's unseen sub-tasks: the two orders of this corner pair (docs/reference.md §1).
 UNSEEN_TRIANGLE_PAIR = frozenset({"top_right", "bottom_right"})
@@ -59,6 +60,8 @@ class Family:
     """Draws the ordered sub-task ids of one instance for a split (the order may be random)."""
     containing: Callable[[str, np.random.Generator], tuple[str, ...]]
     """Draws a sequence that contains a given sub-task (a custom instruction file evaluates every line's)."""
+    primitive: PrimitiveConfig = PrimitiveConfig()
+    """How this family's pick-and-places are carried out (FoldingEnv's default)."""
 
     def draw_sequence(self, split: str, rng: np.random.Generator) -> tuple[SubTask, ...]:
         check_split(split)
@@ -135,7 +138,12 @@ def _half_family() -> Family:
             return ("down",)
         return (("left", "right", "up")[int(rng.integers(3))],)
 
-    return Family("half", "rectangle", 0.125, (-80.0, 80.0), subtasks, sequence, lambda subtask, rng: (subtask,))
+    # A slower carry: the two corners are laid 10 % short of the far corners, at the edge of the layer
+    # beneath. At 0.4 m/s they sprang back or slid over that edge, and 3 mm of noise passed 44 of 50 seen
+    # episodes; at 0.25 m/s 48 of 50 (unseen instructions 50 -> 50, unseen tasks 50 -> 49). The same carry
+    # made the trouser leg fold worse (44 -> 42 of 50), so it is the half fold's alone.
+    return Family("half", "rectangle", 0.125, (-80.0, 80.0), subtasks, sequence, lambda subtask, rng: (subtask,),
+                  primitive=PrimitiveConfig(carry_speed_m_s=0.25))
 
 
 def _tshirt_family() -> Family:

@@ -58,8 +58,10 @@ def source_digest(files: list[Path]) -> str:
 
 
 def simulator_version() -> str:
-    """A hash of tasks/ (scenes, physics, oracle): what the oracle's rollouts depend on."""
-    return f"{_version('langfold')}+tasks.{source_digest(_tasks_files())}"
+    """What the oracle's rollouts depend on: a hash of tasks/ (scenes, physics, oracle) and the simulator's
+    package versions, so a cached reference never serves a run on another MuJoCo."""
+    packages = "+".join(f"{name}.{version}" for name, version in simulator_packages().items())
+    return f"{_version('langfold')}+tasks.{source_digest(_tasks_files())}+{packages}"
 
 
 def _version(package: str) -> str | None:
