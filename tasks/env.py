@@ -157,7 +157,9 @@ class FoldingEnv(dm_env.Environment):
         self.spec = spec
         self.family = get_family(spec.family)
         self.scene_config = scene_config
-        self.primitive_config = self.family.primitive if primitive_config is None else primitive_config
+        # None: each sub-task's own carry (tasks.families); a config given here serves every step instead.
+        self.primitive_config = PrimitiveConfig() if primitive_config is None else primitive_config
+        self._primitive_chosen = primitive_config is not None
         # `plan`: the episode's plan_episode(spec, custom_instructions), when the caller has made it already.
         self.plan = plan_episode(spec, custom_instructions) if plan is None else list(plan)
         self.cloth, self.rotation_deg, self.shift_m = draw_cloth(spec)
@@ -199,8 +201,7 @@ class FoldingEnv(dm_env.Environment):
         action = to_action(action)
         planned = self.plan[self._step]
         try:
-            report = execute(self.scene, action, self.primitive_config,
-                             self.on_sim_step)
+            report = execute(self.scene, action, self.primitive_for(planned.subtask), self.on_sim_step)
         except UnstableSimulationError as error:
             self.failure = str(error)
             return dm_env.termination(0.0, self._timestep_observation())
@@ -290,9 +291,13 @@ class FoldingEnv(dm_env.Environment):
             arm.set_warm_start(seed)
         mujoco.mj_forward(scene.model, scene.data)
 
-    def oracle_branch(self, state: SimState, moves: tuple[Move, ...]) -> tuple[np.ndarray | None, str | None]:
-        """The cloth after the oracle executes `moves` (one step: one hand per move) from `state`, and the
-        failure if one occurred.
+    def primitive_for(self, subtask: SubTask) -> PrimitiveConfig:
+        """How a step of `subtask` is carried out: its own configuration, unless the env was given one."""
+        return self.primitive_config if self._primitive_chosen else subtask.primitive
+
+    def oracle_branch(self, state: SimState, planned: PlannedStep) -> tuple[np.ndarray | None, str | None]:
+        """The cloth after the oracle executes the moves of `planned` (one step: one hand per move) from
+        `state`, and the failure if one occurred.
 
         The environment is left in the state it had before the call; episode bookkeeping (step index,
         history) is untouched. This is how a policy's move is scored against the oracle's move from
@@ -302,7 +307,7 @@ class FoldingEnv(dm_env.Environment):
         self.restore_state(state)
         failure = None
         try:
-            execute(self.scene, self.action_for_moves(moves), self.primitive_config)
+            execute(self.scene, self.action_for_moves(planned.moves), self.primitive_for(planned.subtask))
             positions = self.cloth_positions()
         except (UnstableSimulationError, InvalidActionError) as error:
             positions, failure = None, str(error)

@@ -40,6 +40,7 @@ class SubTask:
     role: str  # "seen" | "unseen" | "oracle"
     moves: tuple[Move, ...]
     two_handed: bool = False   # the moves are done in pairs, one per hand, as the paper's two pickers do
+    primitive: PrimitiveConfig = PrimitiveConfig()   # how its pick-and-places are carried out (FoldingEnv)
 
     @property
     def steps(self) -> tuple[tuple[Move, ...], ...]:
@@ -60,8 +61,6 @@ class Family:
     """Draws the ordered sub-task ids of one instance for a split (the order may be random)."""
     containing: Callable[[str, np.random.Generator], tuple[str, ...]]
     """Draws a sequence that contains a given sub-task (a custom instruction file evaluates every line's)."""
-    primitive: PrimitiveConfig = PrimitiveConfig()
-    """How this family's pick-and-places are carried out (FoldingEnv's default)."""
 
     def draw_sequence(self, split: str, rng: np.random.Generator) -> tuple[SubTask, ...]:
         check_split(split)
@@ -126,24 +125,27 @@ _HALF_MOVES = {
 }
 
 
+# A slower carry: the two corners are laid 10 % short of the far corners, at the edge of the layer
+# beneath. At 0.4 m/s they sprang back or slid over that edge, and 3 mm of noise passed 44 of 50 seen
+# episodes; at 0.25 m/s 48 of 50 (unseen instructions 50 -> 50, unseen tasks 50 -> 49). The trousers'
+# leg fold carries at 0.3 m/s: 0.25 made it worse.
+_HALF_CARRY = PrimitiveConfig(carry_speed_m_s=0.25)
+
+
 def _half_family() -> Family:
     subtasks = {}
     for direction, pairs in _HALF_MOVES.items():
         moves = tuple(Move(p, t, g) for (p, t), g in zip(pairs, (0.9, 0.9, 1.0)))
         # Two hands take the two corners, then one hand the middle of the edge.
-        subtasks[direction] = SubTask(direction, "unseen" if direction == "down" else "seen", moves, two_handed=True)
+        subtasks[direction] = SubTask(direction, "unseen" if direction == "down" else "seen", moves, two_handed=True,
+                                      primitive=_HALF_CARRY)
 
     def sequence(split: str, rng: np.random.Generator) -> tuple[str, ...]:
         if POLICY_ROLE[split] == "unseen":
             return ("down",)
         return (("left", "right", "up")[int(rng.integers(3))],)
 
-    # A slower carry: the two corners are laid 10 % short of the far corners, at the edge of the layer
-    # beneath. At 0.4 m/s they sprang back or slid over that edge, and 3 mm of noise passed 44 of 50 seen
-    # episodes; at 0.25 m/s 48 of 50 (unseen instructions 50 -> 50, unseen tasks 50 -> 49). The same carry
-    # made the trouser leg fold worse (44 -> 42 of 50), so it is the half fold's alone.
-    return Family("half", "rectangle", 0.125, (-80.0, 80.0), subtasks, sequence, lambda subtask, rng: (subtask,),
-                  primitive=PrimitiveConfig(carry_speed_m_s=0.25))
+    return Family("half", "rectangle", 0.125, (-80.0, 80.0), subtasks, sequence, lambda subtask, rng: (subtask,))
 
 
 def _tshirt_family() -> Family:
@@ -158,14 +160,24 @@ def _tshirt_family() -> Family:
                   lambda subtask, rng: every)
 
 
+# A slower carry: a leg laid onto the other leg at 0.4 m/s sprang out over that leg's edge or stopped
+# short of it, and 3 mm of noise passed 43 of 50 unseen-tasks episodes (right leg); at 0.3 m/s 47 of
+# 50. At 0.25 m/s 42. More cloth-on-cloth friction (1.5) also steadied the fold, but the landing leg's
+# edge then tucked under the other leg (3-9 % of it in the oracle's own fold, against 0-1 %).
+# The waist-to-hem fold keeps 0.4 m/s: at 0.3 its loop stood 48-76 mm high instead of 41-67 (picker, instances 0-3).
+_LEG_FOLD_CARRY = PrimitiveConfig(carry_speed_m_s=0.3)
+
+
 def _trousers_family() -> Family:
     # After a leg fold the moved leg lies on top, so the waist-to-hem fold picks that leg's keypoints:
     # a gripper coming from above grasps the top layer.
     subtasks = {
         "left_fold": SubTask("left_fold", "seen", (
-            Move("waist_left", "waist_right", 1.0), Move("left_hem_outer", "right_hem_outer", 1.0)), two_handed=True),
+            Move("waist_left", "waist_right", 1.0), Move("left_hem_outer", "right_hem_outer", 1.0)), two_handed=True,
+            primitive=_LEG_FOLD_CARRY),
         "right_fold": SubTask("right_fold", "unseen", (
-            Move("waist_right", "waist_left", 1.0), Move("right_hem_outer", "left_hem_outer", 1.0)), two_handed=True),
+            Move("waist_right", "waist_left", 1.0), Move("right_hem_outer", "left_hem_outer", 1.0)), two_handed=True,
+            primitive=_LEG_FOLD_CARRY),
         "waist_to_hem__left": SubTask("waist_to_hem", "oracle", (
             Move("waist_left", "left_hem_outer", 1.0), Move("waist_centre", "left_hem_inner", 1.0)), two_handed=True),
         "waist_to_hem__right": SubTask("waist_to_hem", "oracle", (

@@ -56,7 +56,7 @@ class PrimitiveConfig:
     grasp_radius_m: float = 0.0        # pinch every vertex within this distance of the grasped one
     # Mean speed along the arc. At 0.5 m/s a two-handed trouser-leg fold came down so fast that 20-39 % of
     # the leg ended under the other leg's edge (no continuous collision detection for flex); 0.3 m/s: 0-3 %.
-    # A family may carry slower (tasks.families: the half fold's 0.25 m/s).
+    # A family may carry slower (tasks.families: the half fold at 0.25 m/s, the trousers at 0.3).
     carry_speed_m_s: float = 0.4
     min_carry_s: float = 0.35
     # How far above the layer beneath the grasped vertex is let go: 3 radii, 3 mm above resting on it.

@@ -49,7 +49,7 @@ class SceneConfig:
     solver_iterations: int = 30      # 50 cost 15 % more in stacks (CG stops at the limit there), same folds
     solver_tolerance: float = 1e-5   # MuJoCo's 1e-8 costs 20 % more time with the same folds
     island_discovery: bool = False   # the cloth is one island: finding it each step buys nothing
-    table_friction: float = 1.0      # MuJoCo takes the larger of two geoms' coefficients: cloth on table
+    table_friction: float = 1.0      # cloth on table (the table's contact priority makes it so); cloth on cloth: the material's
     material: ClothMaterial = field(default_factory=ClothMaterial)
 
     def camera(self) -> CameraInfo:
@@ -102,7 +102,7 @@ def _frame(mode: str, config: SceneConfig) -> _Frame:
     root.asset.add("material", name="table", texture="grid", texrepeat=[8, 8])
     root.worldbody.add("light", pos=[0.3, -0.3, 1.5], dir=[-0.2, 0.2, -1], castshadow=False)
     root.worldbody.add("geom", name="table", type="plane", size=[0.6, 0.6, 0.01], material="table",
-                       friction=[config.table_friction, 0.005, 0.0001])
+                       friction=[config.table_friction, 0.005, 0.0001], priority=1)
     root.worldbody.add("camera", name="top", pos=list(camera_info.position),
                        xyaxes=[1, 0, 0, 0, 1, 0], fovy=config.camera_fovy_deg)
     # Diagonally opposite the arm, so the robot does not hide the cloth in pictures for people.

@@ -455,3 +455,12 @@ def test_two_runs_on_one_folder_share_the_work(random_run: Path, tmp_path: Path)
     with sqlite3.connect(out / STORE_FILENAME) as db:
         assert db.execute("SELECT COUNT(*) FROM claims").fetchone()[0] == 0
         assert db.execute("SELECT SUM(episodes) FROM invocations").fetchone()[0] == 2
+
+
+def test_the_reference_cache_keys_on_the_simulator_packages(monkeypatch):
+    from benchmark.run import provenance
+    now = provenance.simulator_version()
+    assert "mujoco." in now and "dm_control." in now
+    versions = dict(provenance.simulator_packages(), mujoco="9.9.9")
+    monkeypatch.setattr(provenance, "simulator_packages", lambda: versions)
+    assert provenance.simulator_version() != now

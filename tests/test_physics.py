@@ -21,7 +21,7 @@ from tasks.env import FoldingEnv, TaskSpec
 from tasks.families import FAMILY_IDS
 from tasks.fidelity import ideal_fold, silhouette_agreement
 from tasks.metrics import edge_strain, layer_penetration
-from tasks.primitive import InvalidActionError, PickPlace, execute, hands_of
+from tasks.primitive import InvalidActionError, PickPlace, PrimitiveConfig, execute, hands_of
 from tasks.scene import MODES, ClothMaterial, Scene, SceneConfig
 
 CARRY_STRAIN_BOUND = 0.20
@@ -133,12 +133,12 @@ def test_a_corner_placed_to_the_side_stays_where_it_was_placed(side):
     action = env.oracle_action()
     start = env.save_state()
     corner = int(np.argmin(np.linalg.norm(env.cloth_positions()[:, :2] - action.pick[:2], axis=1)))
-    execute(env.scene, action, env.primitive_config)
+    execute(env.scene, action, env.primitive_for(env.current().subtask))
     oracle_corner = env.cloth_positions()[corner, :2].copy()
     env.restore_state(start)
     direction = (action.place - action.pick)[:2] / np.linalg.norm((action.place - action.pick)[:2])
     place = action.place + side * 0.03 * np.array([-direction[1], direction[0], 0.0])
-    execute(env.scene, PickPlace(action.pick, place), env.primitive_config)
+    execute(env.scene, PickPlace(action.pick, place), env.primitive_for(env.current().subtask))
     landed = env.cloth_positions()[corner, :2]
     assert np.linalg.norm(landed - place[:2]) < 0.01 and np.linalg.norm(landed - oracle_corner) > 0.02
     env.close()
@@ -298,7 +298,9 @@ def test_the_oracle_stops_short_only_of_a_target_on_the_outline():
 # diagonal fold ends as a 5 cm tent over 4 layers, and folding a stack drags the layer beneath.
 SILHOUETTE_IOU = {"corner": 0.8, "triangle": 0.8, "half": 0.75, "tshirt": 0.75, "trousers": 0.65}
 STAY_MEAN_BOUND_M = 0.016      # mean displacement of the cloth beyond the fold line (more than 2 spacings)
-STACK_ALLOWANCE_M = 0.04       # above the ideal stack of `layers` x 2 radii (trousers: 5.6 cm, its loop)
+# Above the ideal stack of `layers` x 2 radii. The trousers' waist-to-hem loop is the tallest: its top at
+# 42-64 mm over instances 0-3 (picker), 41-67 mm before the leg fold carried at 0.3 m/s.
+STACK_ALLOWANCE_M = 0.045
 
 
 def _subtasks(env: FoldingEnv):
@@ -336,3 +338,31 @@ def test_ideal_fold_of_a_half_fold_is_half_the_cloth_in_two_layers():
     from tasks.metrics import top_down_mask
     area = top_down_mask(ideal, env.cloth.triangles).sum() / top_down_mask(flat, env.cloth.triangles).sum()
     assert area == pytest.approx(0.5, abs=0.05) and layers.max() == 2
+
+
+def test_a_subtask_carries_at_its_own_speed_unless_the_env_is_told_otherwise():
+    half = FoldingEnv(TaskSpec("half", 0, "seen", "picker"))
+    assert {half.primitive_for(step.subtask).carry_speed_m_s for step in half.plan} == {0.25}
+    trousers = FoldingEnv(TaskSpec("trousers", 0, "seen", "picker"))
+    assert [trousers.primitive_for(step.subtask).carry_speed_m_s for step in trousers.plan] == [0.3, 0.4]
+    corner = FoldingEnv(TaskSpec("corner", 0, "seen", "picker"))
+    assert {corner.primitive_for(step.subtask) for step in corner.plan} == {PrimitiveConfig()}
+    chosen = PrimitiveConfig(carry_speed_m_s=0.5)
+    told = FoldingEnv(TaskSpec("half", 0, "seen", "picker"), primitive_config=chosen)
+    assert all(told.primitive_for(step.subtask) is chosen for step in told.plan)
+
+
+def test_cloth_on_table_and_cloth_on_cloth_have_their_own_friction():
+    import mujoco
+    config = SceneConfig(table_friction=0.7, material=ClothMaterial(friction=1.3))
+    env = FoldingEnv(TaskSpec("corner", 0, "seen", "picker"), scene_config=config, render_observations=False)
+    env.reset()
+    env.step(env.oracle_action())   # a folded corner: cloth on cloth as well as on the table
+    data, table = env.scene.data, mujoco.mj_name2id(env.scene.model, mujoco.mjtObj.mjOBJ_GEOM, "table")
+    n = data.ncon
+    friction, geoms, flexes = data.contact.friction[:n, 0], data.contact.geom[:n], data.contact.flex[:n]
+    on_table = (geoms == table).any(axis=1)
+    on_cloth = (flexes >= 0).all(axis=1)
+    assert on_table.any() and on_cloth.any()
+    assert set(friction[on_table]) == {0.7} and set(friction[on_cloth]) == {1.3}
+    env.close()

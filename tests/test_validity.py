@@ -152,7 +152,7 @@ def test_on_the_oracle_s_path_the_branch_is_the_reference_s_next_state(spec):
     env.reset()
     while env.actor() == "oracle":
         env.step(env.oracle_action())
-    branched, failure = env.oracle_branch(env.save_state(), env.current().moves)
+    branched, failure = env.oracle_branch(env.save_state(), env.current())
     assert failure is None and branched.tobytes() == reference.states[env.step_index].tobytes()
     env.close()
 
@@ -166,7 +166,7 @@ def test_oracle_branch_is_the_move_itself_and_leaves_no_trace(family, mode):
         branched = []
         for _ in range(2):
             if branch:
-                branched.append(env.oracle_branch(env.save_state(), env.current().moves)[0])
+                branched.append(env.oracle_branch(env.save_state(), env.current())[0])
             env.step(env.oracle_action())
             if branch:
                 assert branched[-1].tobytes() == env.cloth_positions().tobytes()

@@ -311,7 +311,7 @@ def _score_move(env: FoldingEnv, episode: _Episode, branch: _Branch, action: Act
         # from it is the reference's next state (tested against the branch): no need to simulate it again.
         oracle_after, failure, how = episode.reference.states[branch.planned_step], None, "reference"
     else:
-        oracle_after, failure = env.oracle_branch(branch.state, branch.planned.moves)
+        oracle_after, failure = env.oracle_branch(branch.state, branch.planned)
         how = "branch"
     entry: dict[str, Any] = {"step": branch.planned_step, "subtask": branch.planned.subtask.id,
                              "move": branch.planned.move_index, "counterfactual": how}

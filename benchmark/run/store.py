@@ -339,8 +339,8 @@ class ReferenceCache:
     """Oracle rollouts shared by every run on this machine (default ``runs/references.sqlite``).
 
     A reference depends only on the initial state and the moves (its key says so) and on the simulator's
-    code: entries are stored under `simulator_version`, so a change to tasks/ invalidates them (they stay
-    in the file, unused). Several runs may read and write at once: WAL, and INSERT OR IGNORE of a
+    code and package versions: entries are stored under `simulator_version`, so a change to tasks/ or to
+    the MuJoCo, dm_control or numpy version invalidates them (they stay in the file, unused). Several runs may read and write at once: WAL, and INSERT OR IGNORE of a
     deterministic value, so a race between two writers stores the same bytes once.
     """
 
