@@ -10,6 +10,7 @@ policy's run folders resumable.
 from __future__ import annotations
 
 import hashlib
+import platform
 import subprocess
 import sys
 from importlib import metadata
@@ -81,6 +82,10 @@ def package_versions() -> dict[str, str]:
     for package in ("langfold", "mujoco", "dm_control", "numpy", "torch"):
         if (found := _version(package)) is not None:
             versions[package] = found
+    # Results repeat bit for bit on one kind of CPU, not across kinds (math libraries choose their code by
+    # CPU features): the same code and packages on another machine ended two noisy T-shirt episodes of
+    # 300 (sigma 1.5 mm) differently.
+    versions["cpu"] = f"{platform.machine()} {_cpu_model()}".strip()
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
                                 text=True, timeout=10, check=True).stdout.strip()
@@ -88,6 +93,16 @@ def package_versions() -> dict[str, str]:
     except (OSError, subprocess.SubprocessError):
         pass   # not a git checkout (an installed wheel): the source hash in the config still identifies it
     return versions
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
 
 
 def run_config(*, policy: str, policy_class: type, policy_options: dict[str, Any], checkpoint: str | None,
