@@ -127,7 +127,7 @@ _HALF_MOVES = {
 
 # A slower carry: the two corners are laid 10 % short of the far corners, at the edge of the layer
 # beneath. At 0.4 m/s they sprang back or slid over that edge, and 3 mm of noise passed 44 of 50 seen
-# episodes; at 0.25 m/s 48 of 50 (unseen instructions 50 -> 50, unseen tasks 50 -> 49). The trousers'
+# episodes; at 0.25 m/s 48 of 50 (unseen instructions 50 and 50, unseen tasks 50 and 47). The trousers'
 # leg fold carries at 0.3 m/s: 0.25 made it worse.
 _HALF_CARRY = PrimitiveConfig(carry_speed_m_s=0.25)
 
@@ -162,9 +162,10 @@ def _tshirt_family() -> Family:
 
 # A slower carry: a leg laid onto the other leg at 0.4 m/s sprang out over that leg's edge or stopped
 # short of it, and 3 mm of noise passed 43 of 50 unseen-tasks episodes (right leg); at 0.3 m/s 47 of
-# 50. At 0.25 m/s 42. More cloth-on-cloth friction (1.5) also steadied the fold, but the landing leg's
+# 50 (left leg: seen 47 -> 49, unseen instructions 46 -> 48). At 0.25 m/s 42. More cloth-on-cloth friction (1.5) also steadied the fold, but the landing leg's
 # edge then tucked under the other leg (3-9 % of it in the oracle's own fold, against 0-1 %).
-# The waist-to-hem fold keeps 0.4 m/s: at 0.3 its loop stood 48-76 mm high instead of 41-67 (picker, instances 0-3).
+# The waist-to-hem fold keeps 0.4 m/s: at 0.3 its loop stood 48-76 mm high instead of 41-67 (picker,
+# instances 0-3). The slower leg fold lands less exactly on the other leg (README, fold fidelity).
 _LEG_FOLD_CARRY = PrimitiveConfig(carry_speed_m_s=0.3)
 
 

@@ -340,8 +340,9 @@ class ReferenceCache:
 
     A reference depends only on the initial state and the moves (its key says so) and on the simulator's
     code and package versions: entries are stored under `simulator_version`, so a change to tasks/ or to
-    the MuJoCo, dm_control or numpy version invalidates them (they stay in the file, unused). Several runs may read and write at once: WAL, and INSERT OR IGNORE of a
-    deterministic value, so a race between two writers stores the same bytes once.
+    the MuJoCo, dm_control or numpy version invalidates them (they stay in the file, unused). Several runs
+    may read and write at once: WAL, and INSERT OR IGNORE of a deterministic value, so a race between two
+    writers stores the same bytes once.
     """
 
     def __init__(self, path: str | Path, simulator_version: str):
