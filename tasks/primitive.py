@@ -80,6 +80,10 @@ class PrimitiveReport:
     wall_s: float
     max_edge_strain: float               # max over carry steps of |length / rest length - 1|
     grasped_vertices: tuple[int, ...] = ()   # one per hand that grasped cloth
+    # Per grasping hand: how far (top-down) its grasped vertex lies from the hand's place point once the
+    # cloth has settled. It is within millimetres when the fingers open; what it gains after is the cloth
+    # sliding or springing back on its own.
+    settled_offsets_m: tuple[float, ...] = ()
 
 
 def _min_jerk(s: np.ndarray) -> np.ndarray:
@@ -235,8 +239,10 @@ def execute(scene: Scene, action: Action, config: PrimitiveConfig = PrimitiveCon
     # After mj_step the positions MuJoCo reports lag the state by one step; a forward pass makes what the
     # oracle and the metrics read a function of the state alone, so a restored state reads the same.
     mujoco.mj_forward(model, data)
+    settled = scene.cloth_positions()
+    offsets = tuple(float(np.linalg.norm(settled[c.vertex, :2] - c.end[:2])) for c in carries)
     return PrimitiveReport(carries[0].vertex, sim_steps + settle_steps, settle_steps, time.perf_counter() - started,
-                           max_strain, tuple(c.vertex for c in carries))
+                           max_strain, tuple(c.vertex for c in carries), offsets)
 
 
 def settle(scene: Scene, config: PrimitiveConfig, max_s: float, before_step: Callable[[], None] = lambda: None,

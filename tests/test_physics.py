@@ -8,6 +8,7 @@ Bounds (also in the README):
   trouser-leg fold, at the held vertices) and 10 % at rest after the episode;
 - nothing sinks through the table: every vertex centre stays above -radius (its sphere touches the top);
 - each hand's picked keypoint is within 1 cm of its place point when the grippers open;
+- once the cloth has settled, within 1 cm for the corner folds and within today's values for the others;
 - no MuJoCo warning in any step.
 """
 from __future__ import annotations
@@ -121,6 +122,20 @@ def test_picked_keypoint_reaches_its_target(oracle_episode):
         assert len(released) == len(places)
         for point in released:   # each hand's vertex at its own place (which hand took which is the scene's)
             assert min(np.linalg.norm(point[:2] - place[:2]) for place in places) < LANDING_BOUND_M
+
+
+# Where each hand's grasped vertex lies once the cloth has settled, top-down from its place point. Issue #6
+# asks for 1 cm in every family; only the corner folds meet it. The other bounds guard today's values
+# (picker mode, instance 1: triangle 15.6 mm, half 16.2, T-shirt 18.2, trousers 46.1: a leg's hem corner
+# slides off the other leg after release; README "What is still not crisp") until the slide is fixed.
+SETTLED_OFFSET_BOUND_M = {"corner": 0.01, "triangle": 0.025, "half": 0.025, "tshirt": 0.025, "trousers": 0.06}
+
+
+def test_picked_vertex_stays_near_its_place_point_after_settling(oracle_episode):
+    env, moves, _ = oracle_episode
+    offsets = [offset for record in env.history for offset in record.report.settled_offsets_m]
+    assert len(offsets) == sum(len(hands_of(action)) for _, _, action in moves)
+    assert max(offsets) < SETTLED_OFFSET_BOUND_M[env.spec.family], offsets
 
 
 @pytest.mark.parametrize("side", (1.0, -1.0))

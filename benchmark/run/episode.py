@@ -147,7 +147,8 @@ class _Episode:
         self.actions.append({
             "step": step.step, "actor": step.actor, "subtask": step.subtask, "instruction": step.instruction,
             "hands": [{"pick": h.pick.tolist(), "place": h.place.tolist(), "lift_m": h.lift_m} for h in hands],
-            "grasped_vertices": list(report.grasped_vertices), "sim_steps": report.sim_steps,
+            "grasped_vertices": list(report.grasped_vertices), "settled_offsets_m": list(report.settled_offsets_m),
+            "sim_steps": report.sim_steps,
             "settle_steps": report.settle_steps, "max_edge_strain": _finite_or_none(report.max_edge_strain),
             "done": done, "error_m": _finite_or_none(
                 mean_particle_error(env.cloth_positions(), self.reference.states[step.step])),
