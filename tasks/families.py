@@ -129,7 +129,9 @@ _HALF_MOVES = {
 # beneath. At 0.4 m/s they sprang back or slid over that edge, and 3 mm of noise passed 44 of 50 seen
 # episodes; at 0.25 m/s 48 of 50 (unseen instructions 50 and 50, unseen tasks 50 and 47). The trousers'
 # leg fold carries at 0.3 m/s: 0.25 made it worse.
-_HALF_CARRY = PrimitiveConfig(carry_speed_m_s=0.25)
+# Its arc rises to 0.8 of the fold radius, not a half circle: after a half-circle carry the corners slid
+# on by 9-21 mm once let go (oracle, arm mode, instances 0-3), after this lower arc by at most 2 mm.
+_HALF_CARRY = PrimitiveConfig(carry_speed_m_s=0.25, apex_scale=0.8)
 
 
 def _half_family() -> Family:
@@ -166,7 +168,14 @@ def _tshirt_family() -> Family:
 # edge then tucked under the other leg (3-9 % of it in the oracle's own fold, against 0-1 %).
 # The waist-to-hem fold keeps 0.4 m/s: at 0.3 its loop stood 48-76 mm high instead of 41-67 (picker,
 # instances 0-3). The slower leg fold lands less exactly on the other leg (README, fold fidelity).
-_LEG_FOLD_CARRY = PrimitiveConfig(carry_speed_m_s=0.3)
+# The leg fold's arc rises to 0.8 of the fold radius. After a half circle a hump stood up to 33 mm high
+# along the folded leg when the grippers opened; as it fell, the hem end of the leg slid on by 44-50 mm,
+# off the other leg onto the table. After the lower arc the grasped corners end at most 13 mm from
+# their place points once settled (oracle, arm mode, instances 0-7). At 0.7 the fold pressed 12 % of a
+# leg into the other. The waist-to-hem fold keeps its half circle: its corners still slide on by up to
+# 50 mm, but at 0.6-0.8 it dragged the cloth it should leave by 17-22 mm (mean, picker mode).
+# The towel's triangle fold keeps its half circle too: at 0.8 or 0.6 it was no better.
+_LEG_FOLD_CARRY = PrimitiveConfig(carry_speed_m_s=0.3, apex_scale=0.8)
 
 
 def _trousers_family() -> Family:

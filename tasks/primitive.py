@@ -64,6 +64,7 @@ class PrimitiveConfig:
     # 12 % of its flap into the layer beneath (picker, instance 1; measured with the settle rule below).
     place_clearance_m: float = 0.009
     min_lift_m: float = 0.03            # the apex of a very short carry (the default apex is the fold radius)
+    apex_scale: float = 1.0             # the default apex as a fraction of the fold radius (1: a half circle)
     stack_radius_m: float = 0.02        # the cloth within this distance (top-down) of the place point is "beneath"
     hold_s: float = 0.05                # let the cloth follow before opening
     settle_speed_m_s: float = 0.03      # at rest once 95 % of the vertices are slower than this,
@@ -189,7 +190,8 @@ def execute(scene: Scene, action: Action, config: PrimitiveConfig = PrimitiveCon
         # pressing a folded flap into a stack of layers overstretched it (38 % strain).
         end[2] = max(end[2], 0.0, _stack_top(positions, end, config.stack_radius_m)) + config.place_clearance_m
         if move.lift_m is None:
-            lift = min(max(fold_radius(start, end), config.min_lift_m), MAX_ACTION_HEIGHT_M - max(start[2], end[2]))
+            lift = min(max(config.apex_scale * fold_radius(start, end), config.min_lift_m),
+                       MAX_ACTION_HEIGHT_M - max(start[2], end[2]))
         else:
             lift = move.lift_m
         carries.append(_Carry(hand, vertex, start, end, lift))

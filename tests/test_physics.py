@@ -8,7 +8,7 @@ Bounds (also in the README):
   trouser-leg fold, at the held vertices) and 10 % at rest after the episode;
 - nothing sinks through the table: every vertex centre stays above -radius (its sphere touches the top);
 - each hand's picked keypoint is within 1 cm of its place point when the grippers open;
-- once the cloth has settled, within 1 cm for the corner folds and within today's values for the others;
+- once the cloth has settled, within 1 cm for corner, half and trousers and within today's values for the others;
 - no MuJoCo warning in any step.
 """
 from __future__ import annotations
@@ -125,10 +125,11 @@ def test_picked_keypoint_reaches_its_target(oracle_episode):
 
 
 # Where each hand's grasped vertex lies once the cloth has settled, top-down from its place point. Issue #6
-# asks for 1 cm in every family; only the corner folds meet it. The other bounds guard today's values
-# (picker mode, instance 1: triangle 15.6 mm, half 16.2, T-shirt 18.2, trousers 46.1: a leg's hem corner
-# slides off the other leg after release; README "What is still not crisp") until the slide is fixed.
-SETTLED_OFFSET_BOUND_M = {"corner": 0.01, "triangle": 0.025, "half": 0.025, "tshirt": 0.025, "trousers": 0.06}
+# asks for 1 cm in every family. Picker mode, instance 1: corner 2.7 mm, half 0.8 (16.2 before its lower
+# arc), trousers 3.5 (46.1 before the leg fold's lower arc; in arm mode the waist-to-hem fold's corners
+# still slide on by up to 50 mm). The triangle's and T-shirt's bounds guard today's values (15.6 and
+# 18.2 mm; README "What is still not crisp") until their slides are fixed.
+SETTLED_OFFSET_BOUND_M = {"corner": 0.01, "triangle": 0.025, "half": 0.01, "tshirt": 0.025, "trousers": 0.01}
 
 
 def test_picked_vertex_stays_near_its_place_point_after_settling(oracle_episode):
