@@ -361,11 +361,31 @@ def test_a_subtask_carries_at_its_own_speed_unless_the_env_is_told_otherwise():
     assert {half.primitive_for(step.subtask).carry_speed_m_s for step in half.plan} == {0.25}
     trousers = FoldingEnv(TaskSpec("trousers", 0, "seen", "picker"))
     assert [trousers.primitive_for(step.subtask).carry_speed_m_s for step in trousers.plan] == [0.3, 0.4]
+    assert {half.primitive_for(step.subtask).apex_scale for step in half.plan} == {0.8}
+    assert [trousers.primitive_for(step.subtask).apex_scale for step in trousers.plan] == [0.8, 1.0]
     corner = FoldingEnv(TaskSpec("corner", 0, "seen", "picker"))
     assert {corner.primitive_for(step.subtask) for step in corner.plan} == {PrimitiveConfig()}
     chosen = PrimitiveConfig(carry_speed_m_s=0.5)
     told = FoldingEnv(TaskSpec("half", 0, "seen", "picker"), primitive_config=chosen)
     assert all(told.primitive_for(step.subtask) is chosen for step in told.plan)
+
+
+@pytest.mark.parametrize("apex_scale", (1.0, 0.6))
+def test_the_carry_rises_to_its_apex_scale_of_the_fold_radius(apex_scale):
+    from tasks.primitive import fold_radius
+    env = FoldingEnv(TaskSpec("corner", 0, "seen", "picker"), render_observations=False)
+    env.reset()
+    action = env.oracle_action()
+    gripper = env.scene.hands[0].body_id
+    heights = []
+    config = PrimitiveConfig(apex_scale=apex_scale)
+    execute(env.scene, action, config, lambda k: heights.append(env.scene.data.xpos[gripper, 2]))
+    # The apex lies over the middle of the carry, where the rise from the pick to the release height (the
+    # place plus the clearance; nothing lies beneath this corner's place) is half done.
+    midway = 0.5 * (action.pick[2] + action.place[2] + config.place_clearance_m)
+    expected = apex_scale * fold_radius(action.pick, action.place)
+    env.close()
+    assert max(heights) - midway == pytest.approx(expected, abs=0.002)
 
 
 def test_cloth_on_table_and_cloth_on_cloth_have_their_own_friction():
