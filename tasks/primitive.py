@@ -63,7 +63,7 @@ class PrimitiveConfig:
     # From 4 radii (12 mm) a trouser fold could end 69 mm high; from 2 radii a two-handed half fold pressed
     # 12 % of its flap into the layer beneath (picker, instance 1; measured with the settle rule below).
     place_clearance_m: float = 0.009
-    min_lift_m: float = 0.03            # the apex of a very short carry (the default apex is the fold radius)
+    min_lift_m: float = 0.03            # the apex of a very short carry (the default apex: apex_scale x fold radius)
     apex_scale: float = 1.0             # the default apex as a fraction of the fold radius (1: a half circle)
     stack_radius_m: float = 0.02        # the cloth within this distance (top-down) of the place point is "beneath"
     hold_s: float = 0.05                # let the cloth follow before opening
