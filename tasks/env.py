@@ -185,7 +185,7 @@ class FoldingEnv(dm_env.Environment):
         settle(self.scene, self.primitive_config, SETTLE_AT_RESET_S)
         mujoco.mj_forward(self.scene.model, self.scene.data)   # see tasks.primitive.execute
         try:
-            check_stable(self.scene.data, warnings_before)
+            check_stable(self.scene, warnings_before)
         except UnstableSimulationError as error:
             self.failure = str(error)
             return dm_env.TimeStep(dm_env.StepType.LAST, 0.0, 0.0, self._timestep_observation())

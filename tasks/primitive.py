@@ -218,14 +218,14 @@ def execute(scene: Scene, action: Action, config: PrimitiveConfig = PrimitiveCon
         if on_step is not None:
             on_step(sim_steps)
         max_strain = max(max_strain, scene.max_edge_strain())
-        check_stable(data, warnings_before)
+        check_stable(scene, warnings_before)
     dt = model.opt.timestep
     for _ in range(steps_for(config.hold_s, dt)):
         for c in carries:
             _move_gripper(scene, c.hand, c.end, np.zeros(3))
         mujoco.mj_step(model, data)
         sim_steps += 1
-    check_stable(data, warnings_before)
+    check_stable(scene, warnings_before)
     data.eq_active[scene.grasp_eq_ids] = 0
 
     def hold_hands() -> None:
@@ -235,7 +235,7 @@ def execute(scene: Scene, action: Action, config: PrimitiveConfig = PrimitiveCon
 
     settle_steps = settle(scene, config, config.max_settle_s, hold_hands,
                           None if on_step is None else (lambda k: on_step(sim_steps + k)))
-    check_stable(data, warnings_before)
+    check_stable(scene, warnings_before)
     for arm in scene.arms:
         arm.home(data)
     # After mj_step the positions MuJoCo reports lag the state by one step; a forward pass makes what the
@@ -327,10 +327,24 @@ def _move_gripper(scene: Scene, hand, target: np.ndarray, velocity: np.ndarray, 
         hand.arm.control(scene.data, target, velocity)
 
 
-def check_stable(data, warnings_before: list[int]) -> None:
-    """Raises UnstableSimulationError if any MuJoCo warning count grew (MuJoCo resets silently on NaN)."""
+# Deeper than any contact can press a vertex into the table (its radius is 3 mm): the cloth went through it.
+TABLE_TUNNEL_M = 0.01
+
+
+def check_stable(scene: Scene, warnings_before: list[int]) -> None:
+    """Raises UnstableSimulationError if any MuJoCo warning count grew (MuJoCo resets silently on NaN), or if
+    the cloth is not finite or has passed through the table: MuJoCo 4.1 can diverge that way without a
+    warning (a stiff cloth at a 40 ms step sank 11 cm below the table during the reset)."""
     import mujoco
+    data = scene.data
     for index, (before, warning) in enumerate(zip(warnings_before, data.warning)):
         if warning.number > before:
             name = mujoco.mjtWarning(index).name
             raise UnstableSimulationError(f"unstable simulation: MuJoCo warning {name} at t={data.time:.3f} s")
+    heights = data.xpos[scene.vertex_body_ids, 2]
+    lowest = int(np.argmin(heights)) if np.all(np.isfinite(heights)) else None
+    if lowest is None or heights[lowest] < -TABLE_TUNNEL_M:
+        where = "a cloth position is not finite" if lowest is None else \
+            f"vertex {lowest} is {-heights[lowest]:.3f} m below the table top"
+        raise UnstableSimulationError(f"unstable simulation: the cloth went through the table ({where}) "
+                                      f"at t={data.time:.3f} s")

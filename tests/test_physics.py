@@ -22,7 +22,8 @@ from tasks.env import FoldingEnv, TaskSpec
 from tasks.families import FAMILY_IDS
 from tasks.fidelity import ideal_fold, silhouette_agreement
 from tasks.metrics import edge_strain, layer_penetration
-from tasks.primitive import InvalidActionError, PickPlace, PrimitiveConfig, execute, hands_of
+from tasks.primitive import (InvalidActionError, PickPlace, PrimitiveConfig, UnstableSimulationError, check_stable,
+                             execute, hands_of)
 from tasks.scene import MODES, ClothMaterial, Scene, SceneConfig
 
 CARRY_STRAIN_BOUND = 0.20
@@ -231,14 +232,26 @@ def test_instances_and_streams_differ():
 
 
 def test_unstable_simulation_is_a_failed_episode_not_a_crash():
-    # A 40 ms step with a very stiff cloth diverges; MuJoCo would reset silently, we report it. (The towel,
-    # with a quarter of the bending stiffness, stays stable even so; the rectangle does not.)
+    # A 40 ms step with a cloth 500 000 times stiffer diverges: under MuJoCo 4.1 without a warning, the cloth
+    # sinking through the table during the reset; we report it instead of folding a broken state.
     env = FoldingEnv(TaskSpec("half", 0, "seen", "picker"),
-                     scene_config=SceneConfig(timestep_s=0.04, material=ClothMaterial(young_pa=1e9)))
+                     scene_config=SceneConfig(timestep_s=0.04, material=ClothMaterial(young_pa=1e11)))
     timestep = env.reset()
     while not timestep.last():
         timestep = env.step(env.oracle_action())
-    assert env.failure is not None and "unstable simulation" in env.failure and "mjWARN_" in env.failure
+    assert env.failure is not None and "unstable simulation" in env.failure and "through the table" in env.failure
+    env.close()
+
+
+def test_a_simulator_warning_is_reported_as_unstable():
+    import mujoco
+    env = FoldingEnv(TaskSpec("corner", 0, "seen", "picker"))
+    env.reset()
+    before = [w.number for w in env.scene.data.warning]
+    check_stable(env.scene, before)   # a settled cloth: nothing to report
+    env.scene.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number += 1
+    with pytest.raises(UnstableSimulationError, match="unstable simulation: MuJoCo warning mjWARN_BADQACC"):
+        check_stable(env.scene, before)
     env.close()
 
 
