@@ -232,8 +232,8 @@ def test_instances_and_streams_differ():
 
 
 def test_unstable_simulation_is_a_failed_episode_not_a_crash():
-    # A 40 ms step with a cloth 500 000 times stiffer diverges: under MuJoCo 4.1 without a warning, the cloth
-    # sinking through the table during the reset; we report it instead of folding a broken state.
+    # A 40 ms step with a cloth 500 000 times stiffer diverges without a MuJoCo warning (4.0.1 and 4.1.0 alike):
+    # the cloth sinks through the table during the reset. We report it instead of folding a broken state.
     env = FoldingEnv(TaskSpec("half", 0, "seen", "picker"),
                      scene_config=SceneConfig(timestep_s=0.04, material=ClothMaterial(young_pa=1e11)))
     timestep = env.reset()
