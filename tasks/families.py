@@ -88,8 +88,19 @@ def subtask_roles(family: str) -> dict[str, str]:
     return {s.id: s.role for s in get_family(family).subtasks.values()}
 
 
+# The corner and triangle folds carry faster than the default 0.4 m/s: they lay a corner on the middle or
+# on the far corner, not an edge on an edge, and at 0.5 m/s they take 15-18 % fewer steps with the same
+# landings (oracle, arm mode, instances 0-7: settled offsets at most 16.8 and 21.0 mm, median 0.8 and
+# 13.5, against 12.5 and 23.9, median 1.0 and 12.3; no layer pressed into another) and 3 mm of noise
+# passed 145 of 150 corner episodes (143 at 0.4) and 150 of 150 triangle episodes (150). At 0.6 m/s the
+# corners ended up to 29 mm off and a triangle fold pressed 1 % of its flap into the layer beneath. The
+# folds that lay an edge on an edge carry slower (below).
+_TOWEL_CARRY = PrimitiveConfig(carry_speed_m_s=0.5)
+
+
 def _corner_family() -> Family:
-    subtasks = {c: SubTask(c, "unseen" if c == "bottom_right" else "seen", (Move(c, "centre", 0.9),))
+    subtasks = {c: SubTask(c, "unseen" if c == "bottom_right" else "seen", (Move(c, "centre", 0.9),),
+                        primitive=_TOWEL_CARRY)
                 for c in CORNERS}
 
     def sequence(split: str, rng: np.random.Generator) -> tuple[str, ...]:
@@ -106,7 +117,8 @@ def _triangle_family() -> Family:
                 continue
             moves = (Move(first, OPPOSITE_CORNER[first], 1.0), Move(second, OPPOSITE_CORNER[second], 1.0))
             sid = f"{first}__{second}"
-            subtasks[sid] = SubTask(sid, "unseen" if {first, second} == UNSEEN_TRIANGLE_PAIR else "seen", moves)
+            subtasks[sid] = SubTask(sid, "unseen" if {first, second} == UNSEEN_TRIANGLE_PAIR else "seen", moves,
+                                   primitive=_TOWEL_CARRY)
 
     def sequence(split: str, rng: np.random.Generator) -> tuple[str, ...]:
         role = POLICY_ROLE[split]
@@ -167,7 +179,8 @@ def _tshirt_family() -> Family:
 # 50 (left leg: seen 47 -> 49, unseen instructions 46 -> 48). At 0.25 m/s 42. More cloth-on-cloth friction (1.5) also steadied the fold, but the landing leg's
 # edge then tucked under the other leg (3-9 % of it in the oracle's own fold, against 0-1 %).
 # The waist-to-hem fold keeps 0.4 m/s: at 0.3 its loop stood 48-76 mm high instead of 41-67 (picker,
-# instances 0-3). The slower leg fold lands less exactly on the other leg (README, fold fidelity).
+# instances 0-3); at 0.5 its corners slid on by up to 50 mm where they had stopped within 2-8 mm (arm,
+# instances 0, 4 and 5 of 0-7). The slower leg fold lands less exactly on the other leg (README, fold fidelity).
 # The leg fold's arc rises to 0.8 of the fold radius. After a half circle a hump stood up to 33 mm high
 # along the folded leg when the grippers opened; as it fell, the hem end of the leg slid on by 44-50 mm,
 # off the other leg onto the table. After the lower arc the grasped corners end at most 13 mm from

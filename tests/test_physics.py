@@ -376,8 +376,11 @@ def test_a_subtask_carries_at_its_own_speed_unless_the_env_is_told_otherwise():
     assert [trousers.primitive_for(step.subtask).carry_speed_m_s for step in trousers.plan] == [0.3, 0.4]
     assert {half.primitive_for(step.subtask).apex_scale for step in half.plan} == {0.8}
     assert [trousers.primitive_for(step.subtask).apex_scale for step in trousers.plan] == [0.8, 1.0]
-    corner = FoldingEnv(TaskSpec("corner", 0, "seen", "picker"))
-    assert {corner.primitive_for(step.subtask) for step in corner.plan} == {PrimitiveConfig()}
+    for towel in ("corner", "triangle"):
+        env = FoldingEnv(TaskSpec(towel, 0, "seen", "picker"))
+        assert {env.primitive_for(step.subtask) for step in env.plan} == {PrimitiveConfig(carry_speed_m_s=0.5)}
+    tshirt = FoldingEnv(TaskSpec("tshirt", 0, "seen", "picker"))
+    assert {tshirt.primitive_for(step.subtask) for step in tshirt.plan} == {PrimitiveConfig()}
     chosen = PrimitiveConfig(carry_speed_m_s=0.5)
     told = FoldingEnv(TaskSpec("half", 0, "seen", "picker"), primitive_config=chosen)
     assert all(told.primitive_for(step.subtask) is chosen for step in told.plan)
