@@ -126,10 +126,11 @@ def test_picked_keypoint_reaches_its_target(oracle_episode):
 
 
 # Where each hand's grasped vertex lies once the cloth has settled, top-down from its place point. Issue #6
-# asks for 1 cm in every family. Picker mode, instance 1: corner 2.7 mm, half 0.8 (16.2 before its lower
+# asks for 1 cm in every family. Picker mode, instance 1: corner 2.3 mm, half 0.8 (16.2 before its lower
 # arc), trousers 3.5 (46.1 before the leg fold's lower arc; in arm mode the waist-to-hem fold's corners
-# still slide on by up to 50 mm). The triangle's and T-shirt's bounds guard today's values (15.6 and
-# 18.2 mm; README "What is still not crisp") until their slides are fixed.
+# still slide on by up to 50 mm). The triangle's and T-shirt's bounds guard today's values (19.6 and
+# 18.2 mm; the triangle's 15.2 when it carried at 0.4 m/s; README "What is still not crisp") until
+# their slides are fixed.
 SETTLED_OFFSET_BOUND_M = {"corner": 0.01, "triangle": 0.025, "half": 0.01, "tshirt": 0.025, "trousers": 0.01}
 
 
