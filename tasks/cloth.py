@@ -40,9 +40,9 @@ Sizes and proportion ranges drawn by `make_cloth` (metres; outlines snap to whol
 - trousers: waist width U(0.28, 0.34), length U(0.40, 0.50), rise (waist to crotch) U(0.09, 0.12);
   two straight legs separated by a two-cell gap. Left-right symmetric.
 
-Garment spacing is chosen per instance so that the mesh holds about `_GARMENT_VERTICES` vertices
-whatever its drawn size (T-shirt spacing 0.020-0.024 m, trousers 0.022-0.027 m): the
-simulator's cost grows with vertex count, and garments must simulate within twice the towel's time.
+Garment spacing is chosen per instance so that the mesh holds about `_TSHIRT_VERTICES` or
+`_TROUSERS_VERTICES` vertices whatever its drawn size (T-shirt 180-215 vertices at a spacing of
+0.023-0.027 m, trousers 232-272 at 0.022-0.027 m): the simulator's cost grows with vertex count.
 """
 
 from __future__ import annotations
@@ -62,8 +62,12 @@ _SQUARE_JITTER = 0.3          # of a cell: how far the towel's free vertices mov
 _SQUARE_MESH_SEED = 20261215
 _SQUARE_BENDING_SCALE = 0.25
 _SQUARE_YOUNG_SCALE = 0.5
-# Vertices aimed at for a garment; cell rounding puts actual counts within about 10 % of this.
-_GARMENT_VERTICES = 250  # about the towel's 225: a garment action then costs well under 2x a towel action
+# Vertices aimed at per garment; cell rounding puts actual counts within about 10 % of these.
+# The T-shirt's 200 (not the trousers' 250): at 250 the short sleeve folded onto the body tucked up to
+# 30 % of itself under the body's layer (2 of 16 instances), at 200 none did, and its steps cost less.
+# The trousers keep 250: at 200 their grasped points settled a median 11 mm from the target, not 3 mm.
+_TSHIRT_VERTICES = 200
+_TROUSERS_VERTICES = 250
 
 
 @dataclass(frozen=True, eq=False)  # eq=False: field-wise == on arrays would raise, not compare
@@ -301,7 +305,7 @@ def _tshirt(
     h = _spacing_for_vertices(
         body_width * body_length + 2.0 * sleeve_length * sleeve_height,
         body_width + body_length + 2.0 * sleeve_length,
-        _GARMENT_VERTICES,
+        _TSHIRT_VERTICES,
     )
     # Snap the overall width (the largest dimension) rather than each sleeve, so rounding errors
     # do not add up across body and sleeves; both widths are even, so the sleeves match.
@@ -341,7 +345,7 @@ def _trousers(waist_width: float, length: float, rise: float) -> ClothMesh:
     gap = 2  # crotch gap in cells: the smallest even width, so the crotch node is on the centre line
     # A full c x r-cell rectangle has (c + 1)(r + 1) nodes; a two-cell gap down the legs removes
     # one node per leg row, leaving c r + c + rise_rows + 1.
-    h = _spacing_for_vertices(waist_width * length, waist_width + rise, _GARMENT_VERTICES)
+    h = _spacing_for_vertices(waist_width * length, waist_width + rise, _TROUSERS_VERTICES)
     cols = _even_cells(waist_width, h, gap + 2)
     rows = _cells(length, h, 4)
     rise_r = min(_cells(rise, h, 2), rows - 2)

@@ -23,7 +23,7 @@ EXPECTED_KEYPOINTS = {
         "right_hem_outer", "right_hem_inner", "crotch",
     ),
 }
-VERTEX_RANGES = {"square": (225, 225), "rectangle": (165, 195), "tshirt": (215, 290), "trousers": (215, 290)}
+VERTEX_RANGES = {"square": (225, 225), "rectangle": (165, 195), "tshirt": (170, 230), "trousers": (215, 290)}
 EPS = 1e-9
 
 
