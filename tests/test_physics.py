@@ -129,9 +129,9 @@ def test_picked_keypoint_reaches_its_target(oracle_episode):
 # asks for 1 cm in every family. Picker mode, instance 1: corner 2.3 mm, half 0.8 (16.2 before its lower
 # arc), trousers 3.5 (46.1 before the leg fold's lower arc; in arm mode the waist-to-hem fold's corners
 # still slide on by up to 50 mm). The triangle's and T-shirt's bounds guard today's values (19.6 and
-# 18.2 mm; the triangle's 15.2 when it carried at 0.4 m/s; README "What is still not crisp") until
-# their slides are fixed.
-SETTLED_OFFSET_BOUND_M = {"corner": 0.01, "triangle": 0.025, "half": 0.01, "tshirt": 0.025, "trousers": 0.01}
+# 12.3 mm; the triangle's 15.2 when it carried at 0.4 m/s, the T-shirt's 18.2 at 250 vertices; README
+# "What is still not crisp") until their slides are fixed.
+SETTLED_OFFSET_BOUND_M = {"corner": 0.01, "triangle": 0.025, "half": 0.01, "tshirt": 0.02, "trousers": 0.01}
 
 
 def test_picked_vertex_stays_near_its_place_point_after_settling(oracle_episode):
