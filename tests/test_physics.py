@@ -101,6 +101,20 @@ def test_no_layer_passes_through_another(oracle_episode):
     assert max(fractions) <= PENETRATION_BOUND, fractions
 
 
+def test_the_short_sleeve_stays_on_top_of_the_body():
+    # Arm mode, instance 1: at 250 vertices 30 % of this left sleeve ended under the body's edge, its tip
+    # on the table; at the T-shirt's 200 none of it does.
+    env = FoldingEnv(TaskSpec("tshirt", instance=1, split="seen", mode="arm"), render_observations=False)
+    env.reset()
+    assert env.current().subtask.id == "left_sleeve"
+    before = env.cloth_positions()
+    env.step(env.oracle_action())
+    radius = env.scene_config.material.radius_m
+    fraction = layer_penetration(before, env.cloth_positions(), env.cloth.triangles, env.cloth.spacing, radius)
+    assert fraction <= PENETRATION_BOUND, fraction
+    env.close()
+
+
 def test_edge_strain_bounded(oracle_episode):
     env, moves, _ = oracle_episode
     carry = [record.report.max_edge_strain for record in env.history]
