@@ -32,6 +32,11 @@ REST_STRAIN_BOUND = 0.10
 LANDING_BOUND_M = 0.01
 
 
+def flap_penetration(env: FoldingEnv, before: np.ndarray, after: np.ndarray) -> float:
+    """`layer_penetration` of one move of this env's cloth, with its mesh and vertex radius."""
+    return layer_penetration(before, after, env.cloth.triangles, env.cloth.spacing, env.scene_config.material.radius_m)
+
+
 class ReleaseProbe:
     """Records where the grasped vertex is at the moment the gripper opens."""
 
@@ -96,8 +101,7 @@ def test_oracle_episode_is_stable(oracle_episode):
 
 def test_no_layer_passes_through_another(oracle_episode):
     env, moves, _ = oracle_episode
-    radius = env.scene_config.material.radius_m
-    fractions = [layer_penetration(before, after, env.cloth.triangles, env.cloth.spacing, radius) for before, after, _ in moves]
+    fractions = [flap_penetration(env, before, after) for before, after, _ in moves]
     assert max(fractions) <= PENETRATION_BOUND, fractions
 
 
@@ -109,8 +113,7 @@ def test_the_short_sleeve_stays_on_top_of_the_body():
     assert env.current().subtask.id == "left_sleeve"
     before = env.cloth_positions()
     env.step(env.oracle_action())
-    radius = env.scene_config.material.radius_m
-    fraction = layer_penetration(before, env.cloth_positions(), env.cloth.triangles, env.cloth.spacing, radius)
+    fraction = flap_penetration(env, before, env.cloth_positions())
     assert fraction <= PENETRATION_BOUND, fraction
     env.close()
 
@@ -219,8 +222,7 @@ def test_self_collision_is_what_keeps_layers_apart():
     before = env.cloth_positions()
     env.step(env.oracle_action())
     # 47 % of the flap below the base without self-collision (0 % with it), against a bound of 5 %.
-    assert layer_penetration(before, env.cloth_positions(), env.cloth.triangles, env.cloth.spacing,
-                             env.scene_config.material.radius_m) > 0.3
+    assert flap_penetration(env, before, env.cloth_positions()) > 0.3
     env.close()
 
 
@@ -294,8 +296,7 @@ def test_arm_mode_episode_folds_like_the_picker():
         env.step(action)
     assert env.failure is None
     assert np.linalg.norm(probe.at_release[0][0][:2] - action.validated().place[:2]) < LANDING_BOUND_M
-    assert layer_penetration(before, env.cloth_positions(), env.cloth.triangles, env.cloth.spacing,
-                             env.scene_config.material.radius_m) <= PENETRATION_BOUND
+    assert flap_penetration(env, before, env.cloth_positions()) <= PENETRATION_BOUND
     env.close()
 
 
