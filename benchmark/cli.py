@@ -100,6 +100,35 @@ def _parser() -> argparse.ArgumentParser:
     validate.add_argument("--tables-only", action="store_true",
                           help="rebuild the tables from the finished probe runs without simulating")
 
+    collect = commands.add_parser("collect", help="oracle demonstrations on the train seed stream, one HDF5 file per "
+                                                  "family (resumable; verified when written and when read)")
+    collect.add_argument("--demos", type=int, default=100, help="demonstrations per family (default 100)")
+    collect.add_argument("--families", type=_csv, default=FAMILY_IDS, help="comma-separated (default: all five)")
+    collect.add_argument("--mode", default="arm", help=f"one of {', '.join(MODES)} (default arm)")
+    collect.add_argument("--seed", type=int, default=0)
+    collect.add_argument("--workers", type=int, default=None, help="worker processes (default: CPU count)")
+    collect.add_argument("--out", default="data/demos", help="folder for <family>.hdf5 (default data/demos)")
+    collect.add_argument("--verify", action="store_true", help="only read back and check what the folder holds")
+    collect.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    trainer = commands.add_parser("train", help="train a learned policy on demonstrations (resumable; "
+                                                "writes the checkpoint, its log and a plot)")
+    trainer.add_argument("--policy", required=True, help="edge-gnn, ours or ours-nograph")
+    trainer.add_argument("--data", default="data/demos", help="the folder `bench collect` wrote (default data/demos)")
+    trainer.add_argument("--out", required=True, help="checkpoint file to write, e.g. data/checkpoints/ours.pt")
+    trainer.add_argument("--config", default="cpu", help="network size: cpu (default) or paper")
+    trainer.add_argument("--gnn", default=None, help="the edge GNN checkpoint `ours` uses (bench train --policy edge-gnn)")
+    trainer.add_argument("--epochs", type=int, default=None, help="default: 60 for ours, 40 for edge-gnn")
+    trainer.add_argument("--variants", type=int, default=8, help="augmented views per training sample (default 8)")
+    trainer.add_argument("--batch-size", type=int, default=32)
+    trainer.add_argument("--lr", type=float, default=3e-4)
+    trainer.add_argument("--seed", type=int, default=0)
+    trainer.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    trainer.add_argument("--demos", type=int, default=None, help="use only the first N demonstrations per family")
+    trainer.add_argument("--holdout-every", type=int, default=10,
+                         help="hold out every Nth instance of each family for validation (default 10)")
+    trainer.add_argument("--quiet", action="store_true", help="no progress bar")
+
     speed = commands.add_parser("speed", help="simulator speed per family and mode")
     speed.add_argument("--families", type=_csv, default=FAMILY_IDS, help="comma-separated (default: all five)")
     speed.add_argument("--modes", type=_csv, default=MODES, help="comma-separated (default: arm,picker)")
@@ -182,12 +211,12 @@ def _run(args: argparse.Namespace, command: str) -> int:
 
 def _capacity(args: argparse.Namespace) -> int:
     from benchmark.run.capacity import measure_policy_capacity
-    from benchmark.run.options import RunError, load_checked_policy
+    from benchmark.run.options import RunError, checked_checkpoint, load_checked_policy
 
     if args.threads is not None and args.threads < 1:
         raise UsageError(f"--threads must be >= 1, got {args.threads}")
     try:
-        policy = load_checked_policy(args.policy, args.checkpoint)
+        policy = load_checked_policy(args.policy, checked_checkpoint(args.policy, args.checkpoint))
     except RunError as error:
         raise UsageError(str(error)) from None
     if policy.torch_module() is None:
@@ -250,6 +279,61 @@ def _validate(args: argparse.Namespace, command: str) -> int:
     return 0 if met else 1
 
 
+def _collect(args: argparse.Namespace) -> int:
+    # The one place the harness's CLI reaches into training/: inside the command, never at import.
+    from training.demos import DemoFileError, collect, verify
+
+    _check(args.families, FAMILY_IDS, "family")
+    _check([args.mode], MODES, "mode")
+    if args.demos < 1:
+        raise UsageError(f"--demos must be >= 1, got {args.demos}")
+    try:
+        if not args.verify:
+            collect(args.out, args.demos, args.families, args.mode, args.seed, args.workers, args.quiet)
+        counts = verify(args.out, args.families)
+    except DemoFileError as error:
+        raise UsageError(str(error)) from None
+    print(f"{args.out}: " + ", ".join(f"{family} {count}" for family, count in counts.items())
+          + " demonstrations, all verified")
+    return 0
+
+
+TRAINABLE = ("edge-gnn", "ours", "ours-nograph")
+
+
+def _train(args: argparse.Namespace, command: str) -> int:
+    _check([args.policy], TRAINABLE, "trainable policy")
+    for name in ("epochs", "variants", "batch_size", "threads", "demos", "holdout_every"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    from training.demos import DemoFileError
+    from training.loop import TrainingInterrupted
+
+    try:
+        if args.policy == "edge-gnn":
+            from training.edge_gnn import train_edge_gnn
+
+            result = train_edge_gnn(args.data, args.out, epochs=args.epochs or 40, threads=args.threads,
+                                    seed=args.seed, quiet=args.quiet)
+        else:
+            from training.ours import train_ours
+
+            result = train_ours(args.data, args.out, use_graph=args.policy == "ours", config_name=args.config,
+                                gnn_path=args.gnn, epochs=args.epochs or 60, variants=args.variants,
+                                batch_size=args.batch_size, lr=args.lr, seed=args.seed, threads=args.threads,
+                                demos=args.demos, holdout_every=args.holdout_every, quiet=args.quiet,
+                                command=command)
+    except (DemoFileError, FileNotFoundError, ValueError) as error:
+        raise UsageError(str(error)) from None
+    except TrainingInterrupted as error:
+        print(f"bench train: {error}", file=sys.stderr)
+        return 130
+    print(json.dumps(result, indent=2, default=str))
+    print(f"checkpoint: {args.out}")
+    return 0
+
+
 def _speed(args: argparse.Namespace) -> int:
     _check(args.families, FAMILY_IDS, "family")
     _check(args.modes, MODES, "mode")
@@ -290,6 +374,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _report(args, command)
         if args.command == "validate":
             return _validate(args, command)
+        if args.command == "collect":
+            return _collect(args)
+        if args.command == "train":
+            return _train(args, command)
         return _speed(args)
     except UsageError as error:
         print(f"bench {args.command}: error: {error}", file=sys.stderr)

@@ -28,6 +28,9 @@ BUILTIN: dict[str, str] = {
     "skip": "policies.probes:Skip",
     "mirror": "policies.probes:Mirror",
     "offset": "policies.probes:Offset",
+    # Learned policies: the light configuration module; the network loads with the checkpoint.
+    "ours": "policies.learned.ours.configuration:OursPolicy",
+    "ours-nograph": "policies.learned.ours.configuration:OursNoGraphPolicy",
 }
 
 
@@ -62,6 +65,17 @@ def resolve(name: str) -> type:
                           f"or package.module:ClassName")
 
 
+def packaged_checkpoint(name: str) -> str | None:
+    """The checkpoint file a learned policy ships with (its class's `default_checkpoint()`), if it has one
+    and the file is installed; None for a policy that takes no checkpoint or ships none."""
+    cls = resolve(name)
+    finder = getattr(cls, "default_checkpoint", None)
+    if not getattr(cls, "needs_checkpoint", False) or finder is None:
+        return None
+    path = finder()
+    return str(path) if path.is_file() else None
+
+
 def load_policy(name: str, checkpoint: str | None = None, options: Mapping[str, str] | None = None) -> Policy:
     """Instantiates a policy; learned policies load their checkpoint here, before any episode runs.
 
@@ -75,7 +89,11 @@ def load_policy(name: str, checkpoint: str | None = None, options: Mapping[str, 
     if checkpoint is not None:
         return cls.from_checkpoint(checkpoint, **kwargs)
     if cls.needs_checkpoint:
-        raise PolicyLoadError(f"policy {name!r} is a learned policy: it needs --checkpoint PATH")
+        checkpoint = packaged_checkpoint(name)
+        if checkpoint is None:
+            raise PolicyLoadError(f"policy {name!r} is a learned policy and ships no checkpoint: "
+                                  f"it needs --checkpoint PATH")
+        return cls.from_checkpoint(checkpoint, **kwargs)
     try:
         return cls(**kwargs)
     except PolicyLoadError:

@@ -2,7 +2,8 @@
 
 - tasks/ imports nothing of ours but tasks/;
 - policies/ never imports benchmark/ or training/;
-- benchmark/ never imports training/ (an evaluation never depends on training code or datasets), and
+- benchmark/ never imports training/ (an evaluation never depends on training code or datasets), except
+  that the command line's `collect` and `train` sub-commands import it inside their functions, and
   benchmark/report/ never imports benchmark/run/ (a report needs only summaries);
 - no import cycles between our modules at import time (imports inside functions, made when they run,
   and those under TYPE_CHECKING are left out of the cycle check).
@@ -67,12 +68,12 @@ def _is(name: str, package: str) -> bool:
 @pytest.mark.parametrize("path", FILES, ids=lambda p: str(p.relative_to(REPO)))
 def test_import_rules(path: Path) -> None:
     module = _module_name(path)
-    for name, _ in _imports(path):
+    for name, top_level in _imports(path):
         if _is(module, "tasks"):
             assert _is(name, "tasks"), f"{module} imports {name}: tasks/ imports nothing of ours"
         if _is(module, "policies"):
             assert not _is(name, "benchmark") and not _is(name, "training"), f"{module} imports {name}"
-        if _is(module, "benchmark"):
+        if _is(module, "benchmark") and not (module == "benchmark.cli" and not top_level):
             assert not _is(name, "training"), f"{module} imports {name}: the harness never imports training"
         if _is(module, "benchmark.report"):
             assert not _is(name, "benchmark.run"), f"{module} imports {name}: a report needs only summaries"

@@ -83,6 +83,19 @@ def check_folder(path: Path, what: str) -> None:
         raise RunError(f"{what} {path} is a file, not a folder")
 
 
+def checked_checkpoint(name: str, checkpoint: str | None) -> str | None:
+    """The checkpoint a run loads: the one given, else the one the policy ships with (if any), so that the
+    run's configuration records the file (path and SHA-256) whichever way it was chosen."""
+    from policies.registry import PolicyLoadError, packaged_checkpoint
+
+    if checkpoint is not None:
+        return checkpoint
+    try:
+        return packaged_checkpoint(name)
+    except PolicyLoadError as error:
+        raise RunError(str(error)) from None
+
+
 def load_checked_policy(name: str, checkpoint: str | None, options: tuple[tuple[str, str], ...] = ()):
     """load_policy, with every failure turned into a RunError that names the policy and the file."""
     from policies.registry import PolicyLoadError, load_policy

@@ -15,14 +15,14 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, TextIO
 
 from benchmark.run.executors import make_executor
 from benchmark.run.options import (REFERENCE_CACHE_FILENAME, RunError, RunOptions, RunStopped, check_folder,
-                                   check_names, check_numbers, load_checked_policy)
+                                   check_names, check_numbers, checked_checkpoint, load_checked_policy)
 from benchmark.run.plan import Job, episode_jobs
 from benchmark.run.progress import Progress
 from benchmark.run.provenance import package_versions, run_config, simulator_version
@@ -87,6 +87,7 @@ def prepare(options: RunOptions) -> Prepared:
     families, splits, custom = _families_and_splits(options)
     if options.out:
         check_folder(Path(options.out), "--out")
+    options = replace(options, checkpoint=checked_checkpoint(options.policy, options.checkpoint))
     policy = load_checked_policy(options.policy, options.checkpoint, options.policy_options)
     config = run_config(policy=options.policy, policy_class=type(policy), policy_options=dict(options.policy_options),
                         checkpoint=options.checkpoint, families=families, splits=splits, instances=options.instances,

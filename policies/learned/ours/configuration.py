@@ -1,0 +1,123 @@
+"""The paper's policy (`ours`) and its ablation without graph tokens (`ours-nograph`): their configuration
+and the Policy classes the registry names. Light: torch is imported by `from_checkpoint`, not here.
+
+The network (modeling.py) reads three token sets: the instruction's per-token embeddings from a frozen
+text encoder, 16 px patches of the top-down height map, and (for `ours`) the nodes of the visible graph
+with features from the frozen edge GNN. A Transformer encoder mixes them; the pick is chosen over graph
+nodes (`ours`) or image patches (`ours-nograph`), the place over image patches.
+
+Where this differs from the paper, and why: the paper picks the argmax graph node and places at the
+argmax of a 224 px heatmap. A perfect node classifier at K = 200 still fails 4 of 12 T-shirt episodes
+here (the nearest node lies 1-2 cm from a sleeve tip and the gripper takes another vertex), so each
+candidate also regresses its offset to the point (`PointHead`), and the chosen point is the candidate's
+pixel plus its offset. `pick_offset=false` restores the paper's node-argmax pick at inference. Both
+hands are predicted from one observation; `two_handed` (a logit over the head tokens) says whether the
+second hand acts.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from policies.base import Policy, PolicyInfo, PolicyLoadError, PolicyOutput
+
+CHECKPOINT_FORMAT = "langfold-ours-1"
+#: The checkpoints that ship with the package (trained by `bench train`; README "Learned policies").
+PACKAGED = Path(__file__).resolve().parent / "checkpoints"
+
+
+@dataclass(frozen=True)
+class OursConfig:
+    use_graph: bool = True
+    image_size: int = 224         # the height map's size; patches of `patch` pixels
+    patch: int = 16
+    dim: int = 256
+    depth: int = 4
+    heads: int = 8
+    mlp_ratio: float = 4.0
+    nodes: int = 100              # K graph nodes
+    text_encoder: str = "minilm"
+    text_width: int = 384
+    text_tokens: int = 32
+    gnn_width: int = 128
+    pick_sigma_px: float = 6.0    # the soft target's width over candidates
+    place_sigma_px: float = 8.0
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "OursConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown configuration keys {unknown}; accepted: {sorted(known)}")
+        return cls(**values)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+#: `cpu`: trains here (2 cores) in about an hour on 100 demonstrations per family; `paper`: the paper's
+#: sizes (dim 512, depth 8, 16 heads, K = 200), for Table III and a workstation with a GPU.
+PRESETS: dict[str, OursConfig] = {
+    "cpu": OursConfig(),
+    "paper": OursConfig(dim=512, depth=8, heads=16, nodes=200),
+}
+
+
+def preset(name: str, use_graph: bool = True) -> OursConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown configuration {name!r}; accepted: {', '.join(PRESETS)}")
+    values = PRESETS[name].to_dict()
+    values["use_graph"] = use_graph
+    return OursConfig(**values)
+
+
+class OursPolicy(Policy):
+    """The paper's Transformer over language, depth-patch and visible-graph tokens."""
+    name = "ours"
+    needs_checkpoint = True
+    use_graph = True
+    shared_modules = ("policies.shared.graph", "policies.shared.observation", "policies.shared.text",
+                      "policies.shared.blocks", "policies.shared.edge_gnn")
+
+    def __init__(self, pick_offset: bool = True, threads: int = 1, clip_weights: str = ""):
+        """`pick_offset`: add each candidate's regressed offset (False: the paper's argmax node or patch);
+        `threads`: torch threads per process; `clip_weights`: a local CLIP RN50 file for a `clip` checkpoint."""
+        if threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
+        self.pick_offset, self.threads, self.clip_weights = pick_offset, threads, clip_weights
+        self._runtime = None
+
+    @classmethod
+    def default_checkpoint(cls) -> Path:
+        return PACKAGED / f"{cls.name}.pt"
+
+    @classmethod
+    def from_checkpoint(cls, path: str, **options: Any) -> "OursPolicy":
+        from policies.learned.ours.modeling import load_runtime
+
+        policy = cls(**options)
+        policy._runtime = load_runtime(path, expect_graph=cls.use_graph, threads=policy.threads,
+                                       clip_weights=policy.clip_weights or None)
+        return policy
+
+    def act(self, observation, env=None) -> PolicyOutput:
+        if self._runtime is None:
+            raise PolicyLoadError(f"policy {self.name!r} has no network: build it with from_checkpoint(path)")
+        return self._runtime.act(observation, pick_offset=self.pick_offset)
+
+    def info(self) -> PolicyInfo:
+        if self._runtime is None:
+            return PolicyInfo()
+        meta = self._runtime.metadata
+        return PolicyInfo(demos=meta.get("demos_per_family"), text_encoder=meta.get("text_encoder_name"),
+                          image_size=self._runtime.config.image_size)
+
+    def torch_module(self):
+        return None if self._runtime is None else self._runtime.model
+
+
+class OursNoGraphPolicy(OursPolicy):
+    """`ours` without graph tokens: the pick is chosen over image patches."""
+    name = "ours-nograph"
+    use_graph = False

@@ -1,0 +1,303 @@
+"""The network of `ours` and `ours-nograph`, the arrays it takes, and the loaded policy (`Runtime`).
+
+Tokens, in this order, each set led by a learned head token and tagged with its modality embedding:
+  text   the frozen encoder's per-token embeddings, projected, with learned positions;
+  image  16 px patches of the height map and the cloth mask, projected, with learned positions;
+  graph  (`ours` only) the visible graph's nodes: the frozen edge GNN's node features, projected, plus
+         Fourier features of the node's pixel, so graph and image tokens share one frame (the paper's
+         graph tokens have no positions; ours need them to say where a node is to sub-node precision).
+A pre-LN Transformer encoder mixes them. `PointHead`s choose the pick over graph nodes (or patches) and
+the place over patches, each with a regressed offset; small MLPs over the head tokens say whether both
+hands act (`two_handed`), whether this action completes the instruction (`completes`) and, the paper's
+success classifier, whether the observed cloth shows the instruction done (`success`).
+"""
+from __future__ import annotations
+
+import hashlib
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from policies.base import PolicyLoadError, PolicyOutput
+from policies.learned.ours.configuration import CHECKPOINT_FORMAT, OursConfig
+from policies.shared.blocks import Encoder, PointHead, choose_points, fourier_features
+from policies.shared.graph import visible_graph
+from policies.shared.observation import image_input
+from tasks.camera import CameraInfo
+from tasks.primitive import PickPlace, TwoHanded
+from tasks.scene import MAX_ACTION_HEIGHT_M, WORKSPACE_HALF_M
+
+HEIGHT_SCALE = 10.0     # height map metres -> network units (a 5 cm stack reads 0.5)
+FOURIER_BANDS = 8
+MODALITIES = ("text", "image", "graph")
+
+
+def image_channels(heights: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(2, S, S) float32: scaled heights above the table, cloth mask."""
+    return np.stack([heights * HEIGHT_SCALE, mask]).astype(np.float32)
+
+
+def graph_arrays(points: np.ndarray, camera: CameraInfo, nodes: int, image_size: int):
+    """The visible graph of a point cloud and its nodes' pixels in the network's image (K, 2)."""
+    graph = visible_graph(points, nodes)
+    node_uv = camera.world_to_pixel(graph.positions) * (image_size / camera.width)
+    node_uv[~graph.valid] = 0.0
+    return graph, node_uv.astype(np.float32)
+
+
+def patch_anchors(config: OursConfig) -> torch.Tensor:
+    """(G*G, 2) the pixel (u, v) at the centre of each patch, row-major."""
+    grid = config.image_size // config.patch
+    centres = torch.arange(grid, dtype=torch.float32) * config.patch + (config.patch - 1) / 2
+    v, u = torch.meshgrid(centres, centres, indexing="ij")
+    return torch.stack([u.reshape(-1), v.reshape(-1)], dim=-1)
+
+
+class OursModel(nn.Module):
+    def __init__(self, config: OursConfig, gnn: nn.Module | None = None):
+        super().__init__()
+        self.config = config
+        dim, patch = config.dim, config.patch
+        grid = config.image_size // patch
+        if config.image_size % patch:
+            raise ValueError(f"image_size {config.image_size} is not a multiple of the patch size {patch}")
+        self.patch_embed = nn.Linear(2 * patch * patch, dim)
+        self.image_positions = nn.Parameter(torch.randn(1, grid * grid, dim) * 0.02)
+        self.text_embed = nn.Linear(config.text_width, dim)
+        self.text_positions = nn.Parameter(torch.randn(1, config.text_tokens, dim) * 0.02)
+        self.head_tokens = nn.Parameter(torch.randn(1, 3, dim) * 0.02)
+        self.modality = nn.Embedding(3, dim)
+        if config.use_graph:
+            self.node_embed = nn.Linear(config.gnn_width, dim)
+            self.node_positions = nn.Linear(4 * FOURIER_BANDS, dim)
+        self.encoder = Encoder(dim, config.depth, config.heads, config.mlp_ratio)
+        self.pick_head = PointHead(dim)
+        self.place_head = PointHead(dim)
+        heads = 3 if config.use_graph else 2
+        self.two_handed = nn.Sequential(nn.LayerNorm(heads * dim), nn.Linear(heads * dim, 1))
+        # The paper's success classifier (Linear, Tanh, Linear over the head tokens), and its twin for
+        # "this action completes the instruction"; both trained after the rest, which is then frozen.
+        self.success = nn.Sequential(nn.Linear(heads * dim, heads * dim), nn.Tanh(), nn.Linear(heads * dim, 1))
+        self.completes = nn.Sequential(nn.Linear(heads * dim, heads * dim), nn.Tanh(), nn.Linear(heads * dim, 1))
+        self.register_buffer("anchors", patch_anchors(config), persistent=False)
+        self.gnn = gnn
+        if gnn is not None:
+            gnn.requires_grad_(False)
+
+    def patches(self, image: torch.Tensor) -> torch.Tensor:
+        batch, channels, size, _ = image.shape
+        p = self.config.patch
+        grid = size // p
+        x = image.reshape(batch, channels, grid, p, grid, p).permute(0, 2, 4, 1, 3, 5)
+        return x.reshape(batch, grid * grid, channels * p * p)
+
+    def forward(self, image: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor,
+                node_features: torch.Tensor | None = None, node_uv: torch.Tensor | None = None,
+                node_valid: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        batch = image.shape[0]
+        heads = self.head_tokens.expand(batch, -1, -1) + self.modality.weight[None]
+        parts = [heads[:, :1], self.text_embed(text) + self.text_positions + self.modality.weight[0],
+                 heads[:, 1:2], self.patch_embed(self.patches(image)) + self.image_positions + self.modality.weight[1]]
+        ones = torch.ones(batch, 1, dtype=torch.bool, device=image.device)
+        keep = [ones, text_mask, ones, torch.ones(batch, self.anchors.shape[0], dtype=torch.bool, device=image.device)]
+        if self.config.use_graph:
+            nodes = (self.node_embed(node_features)
+                     + self.node_positions(fourier_features(node_uv, self.config.image_size, FOURIER_BANDS))
+                     + self.modality.weight[2])
+            parts += [heads[:, 2:3], nodes]
+            keep += [ones, node_valid]
+        tokens = self.encoder(torch.cat(parts, dim=1), key_padding=~torch.cat(keep, dim=1))
+        text_end = 1 + text.shape[1]
+        image_end = text_end + 1 + self.anchors.shape[0]
+        head_index = [0, text_end] + ([image_end] if self.config.use_graph else [])
+        pooled = tokens[:, head_index].reshape(batch, -1)
+        patch_tokens = tokens[:, text_end + 1:image_end]
+        anchors = self.anchors.expand(batch, -1, -1)
+        patch_valid = torch.ones(batch, anchors.shape[1], dtype=torch.bool, device=image.device)
+        place_logits, place_offsets = self.place_head(patch_tokens)
+        if self.config.use_graph:
+            pick_logits, pick_offsets = self.pick_head(tokens[:, image_end + 1:])
+            pick_anchors, pick_valid = node_uv, node_valid
+        else:
+            pick_logits, pick_offsets = self.pick_head(patch_tokens)
+            pick_anchors, pick_valid = anchors, patch_valid
+        return {"pick_logits": pick_logits, "pick_offsets": pick_offsets, "pick_anchors": pick_anchors,
+                "pick_valid": pick_valid, "place_logits": place_logits, "place_offsets": place_offsets,
+                "place_anchors": anchors, "place_valid": patch_valid, "pooled": pooled,
+                "two_handed": self.two_handed(pooled).squeeze(-1)}
+
+    def classifiers(self, pooled: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {"success": self.success(pooled).squeeze(-1), "completes": self.completes(pooled).squeeze(-1)}
+
+
+def lift_pixel(uv: np.ndarray, depth: np.ndarray, mask: np.ndarray, camera: CameraInfo,
+               window_px: int = 2) -> np.ndarray:
+    """The world point seen at a (continuous) pixel of the camera image: on the highest cloth within
+    `window_px` of it (a gripper coming down meets the top layer), or on the table when there is none."""
+    col, row = int(np.clip(np.rint(uv[0]), 0, camera.width - 1)), int(np.clip(np.rint(uv[1]), 0, camera.height_px - 1))
+    rows = slice(max(row - window_px, 0), row + window_px + 1)
+    cols = slice(max(col - window_px, 0), col + window_px + 1)
+    near = np.where(mask[rows, cols], depth[rows, cols], np.inf)
+    distance = float(near.min()) if np.isfinite(near).any() else float(depth[row, col])
+    return camera.pixel_to_world(np.asarray(uv, dtype=np.float64), distance)
+
+
+def _in_workspace(point: np.ndarray) -> np.ndarray:
+    point = point.copy()
+    point[:2] = np.clip(point[:2], -WORKSPACE_HALF_M, WORKSPACE_HALF_M)
+    point[2] = float(np.clip(point[2], 0.0, MAX_ACTION_HEIGHT_M))
+    return point
+
+
+@dataclass
+class Prediction:
+    """What the network says for one observation, in the camera's pixels and in world metres."""
+    pick_px: np.ndarray       # (2, 2) per hand
+    place_px: np.ndarray
+    pick: np.ndarray          # (2, 3)
+    place: np.ndarray
+    two_handed: float         # probabilities
+    completes: float
+    success: float
+
+
+class Runtime:
+    """A loaded checkpoint: the network, its text encoder and frozen edge GNN, and how to act with them."""
+
+    def __init__(self, model: OursModel, text_encoder, metadata: dict[str, Any], threads: int = 1):
+        self.model, self.text_encoder, self.metadata = model.eval(), text_encoder, metadata
+        self.config = model.config
+        self.threads = threads
+
+    def inputs(self, observation) -> dict[str, torch.Tensor]:
+        config = self.config
+        image = image_input(observation, config.image_size)
+        text = self.text_encoder.encode(observation.instruction)
+        batch = {"image": torch.from_numpy(image_channels(image.heights, image.mask))[None],
+                 "text": torch.tensor(text.tokens)[None], "text_mask": torch.tensor(text.mask)[None]}
+        if config.use_graph:
+            from policies.shared.edge_gnn import graph_batch
+
+            graph, node_uv = graph_arrays(observation.points, observation.camera, config.nodes, config.image_size)
+            batch["node_features"] = self.model.gnn.node_features(graph_batch([graph]))
+            batch["node_uv"] = torch.from_numpy(node_uv)[None]
+            batch["node_valid"] = torch.from_numpy(graph.valid)[None]
+        return batch
+
+    def predict(self, observation, pick_offset: bool = True) -> Prediction:
+        torch.set_num_threads(self.threads)
+        with torch.inference_mode():
+            batch = self.inputs(observation)
+            out = self.model(**batch)
+            pick_offsets = out["pick_offsets"] if pick_offset else torch.zeros_like(out["pick_offsets"])
+            pick_px = choose_points(out["pick_logits"], pick_offsets, out["pick_anchors"], out["pick_valid"])[0]
+            place_px = choose_points(out["place_logits"], out["place_offsets"], out["place_anchors"],
+                                     out["place_valid"])[0]
+            classifiers = self.model.classifiers(out["pooled"])
+        camera = observation.camera
+        to_camera = camera.width / self.config.image_size
+        pick_px, place_px = pick_px.double().numpy() * to_camera, place_px.double().numpy() * to_camera
+        depth, mask = np.asarray(observation.depth), np.asarray(observation.mask, dtype=bool)
+        lift = lambda uv: _in_workspace(lift_pixel(uv, depth, mask, camera))   # noqa: E731
+        return Prediction(pick_px, place_px, np.stack([lift(uv) for uv in pick_px]),
+                          np.stack([lift(uv) for uv in place_px]),
+                          float(torch.sigmoid(out["two_handed"][0])), float(torch.sigmoid(classifiers["completes"][0])),
+                          float(torch.sigmoid(classifiers["success"][0])))
+
+    def act(self, observation, pick_offset: bool = True) -> PolicyOutput:
+        p = self.predict(observation, pick_offset)
+        hands = [PickPlace(p.pick[h], p.place[h]) for h in range(2)]
+        action = TwoHanded(*hands) if p.two_handed > 0.5 else hands[0]
+        return PolicyOutput(action, done=p.completes)
+
+
+# -- checkpoints ------------------------------------------------------------------------------------------
+def file_sha256(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def round_to_half(model: OursModel) -> None:
+    """Rounds the weights (not the frozen GNN's, whose features were computed at full precision) to what a
+    float16 checkpoint holds, so that metrics measured after this are the shipped model's."""
+    with torch.no_grad():
+        for name, parameter in model.named_parameters():
+            if not name.startswith("gnn."):
+                parameter.copy_(parameter.half().float())
+
+
+def save_checkpoint(path: str | Path, model: OursModel, metadata: dict[str, Any], half: bool = False) -> None:
+    """The model's weights (float16 with `half`, to keep a shipped file small; the frozen GNN stays float32),
+    its configuration and the metadata (dataset hash, simulator, text encoder, metrics), written atomically."""
+    state = {k: (v.half() if half and v.is_floating_point() and not k.startswith("gnn.") else v)
+             for k, v in model.state_dict().items()}
+    payload = {"format": CHECKPOINT_FORMAT, "config": model.config.to_dict(), "state_dict": state,
+               "metadata": dict(metadata)}
+    if model.gnn is not None:
+        payload["gnn_config"] = dict(model.gnn.config)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_suffix(path.suffix + ".tmp")
+    torch.save(payload, temporary)
+    temporary.replace(path)
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise PolicyLoadError(f"checkpoint {path} not found") from None
+    except Exception as error:  # noqa: BLE001 - a truncated or foreign file raises anything from the unpickler
+        raise PolicyLoadError(f"checkpoint {path} is not a readable torch checkpoint (truncated or corrupt?): "
+                              f"{type(error).__name__}: {error}") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise PolicyLoadError(f"checkpoint {path} has format {found!r}, expected {CHECKPOINT_FORMAT!r} "
+                              "(written by `bench train --policy ours` or `ours-nograph`)")
+    return payload
+
+
+def build_model(payload: dict[str, Any], path: str | Path = "<memory>") -> OursModel:
+    try:
+        config = OursConfig.from_dict(payload["config"])
+        gnn = None
+        if config.use_graph:
+            from policies.shared.edge_gnn import EdgeGNN
+
+            gnn = EdgeGNN(**payload["gnn_config"])
+        model = OursModel(config, gnn)
+        state = {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
+        model.load_state_dict(state)
+    except (KeyError, TypeError, ValueError, RuntimeError) as error:
+        raise PolicyLoadError(f"checkpoint {path} does not fit the network it describes: "
+                              f"{type(error).__name__}: {error}") from None
+    return model
+
+
+def load_runtime(path: str | Path, expect_graph: bool, threads: int = 1, clip_weights: str | None = None) -> Runtime:
+    """The policy's network from a checkpoint, checked: its kind (with or without graph), its simulator."""
+    from policies.shared.text import load_text_encoder
+
+    payload = read_checkpoint(path)
+    model = build_model(payload, path)
+    if model.config.use_graph != expect_graph:
+        kind = "with" if model.config.use_graph else "without"
+        raise PolicyLoadError(f"checkpoint {path} is a model {kind} graph tokens: load it as "
+                              f"{'ours' if model.config.use_graph else 'ours-nograph'}")
+    metadata = payload["metadata"]
+    _warn_on_other_simulator(metadata.get("simulator"), path)
+    text_encoder = load_text_encoder(model.config.text_encoder, clip_weights)
+    return Runtime(model, text_encoder, metadata, threads)
+
+
+def _warn_on_other_simulator(trained_on: str | None, path: str | Path) -> None:
+    import mujoco
+
+    if trained_on and not trained_on.endswith(f"mujoco.{mujoco.__version__}"):
+        warnings.warn(f"checkpoint {path} was trained on demonstrations from {trained_on}; this is MuJoCo "
+                      f"{mujoco.__version__}: its success rates may not carry over", stacklevel=3)

@@ -1,0 +1,111 @@
+"""Small torch building blocks the learned policies share (imported only by their modeling modules).
+
+- :class:`Encoder`: a pre-LN Transformer encoder (ViT style: qkv without bias, GELU MLP), whose
+  attention goes through ``scaled_dot_product_attention`` so FLOP counting can force the math kernel;
+- :class:`PointHead`: where to act, over a set of candidate tokens that each stand at a known pixel
+  (graph nodes, image patches): one logit per candidate and hand, plus a sub-candidate offset in pixels,
+  so that the chosen point is as precise as the regression, not as coarse as the candidates;
+- :func:`fourier_features`: continuous pixel positions as features (for tokens that are not on a grid).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+class Attention(nn.Module):
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.qkv = nn.Linear(dim, 3 * dim, bias=False)
+        self.out = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor, key_padding: torch.Tensor | None = None) -> torch.Tensor:
+        batch, tokens, dim = x.shape
+        q, k, v = self.qkv(x).view(batch, tokens, 3, self.heads, dim // self.heads).permute(2, 0, 3, 1, 4)
+        mask = None if key_padding is None else ~key_padding[:, None, None, :]   # True: attend
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        return self.out(y.transpose(1, 2).reshape(batch, tokens, dim))
+
+
+class Block(nn.Module):
+    def __init__(self, dim: int, heads: int, mlp_ratio: float = 4.0):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim)
+        self.attention = Attention(dim, heads)
+        self.norm2 = nn.LayerNorm(dim)
+        self.mlp = nn.Sequential(nn.Linear(dim, int(dim * mlp_ratio)), nn.GELU(), nn.Linear(int(dim * mlp_ratio), dim))
+
+    def forward(self, x: torch.Tensor, key_padding: torch.Tensor | None = None) -> torch.Tensor:
+        x = x + self.attention(self.norm1(x), key_padding)
+        return x + self.mlp(self.norm2(x))
+
+
+class Encoder(nn.Module):
+    """`depth` pre-LN blocks and a final LayerNorm; `key_padding` (B, T) is True on tokens to ignore."""
+
+    def __init__(self, dim: int, depth: int, heads: int, mlp_ratio: float = 4.0):
+        super().__init__()
+        self.blocks = nn.ModuleList(Block(dim, heads, mlp_ratio) for _ in range(depth))
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, x: torch.Tensor, key_padding: torch.Tensor | None = None) -> torch.Tensor:
+        for block in self.blocks:
+            x = block(x, key_padding)
+        return self.norm(x)
+
+
+def fourier_features(uv: torch.Tensor, size: int, bands: int = 8) -> torch.Tensor:
+    """(..., 2) pixel positions in an image of `size` pixels as (..., 4 * bands) sines and cosines,
+    from a wavelength of twice the image down to 2**(1 - bands) of it."""
+    scaled = uv / size * math.pi
+    frequencies = 2.0 ** torch.arange(bands, dtype=uv.dtype, device=uv.device)
+    angles = scaled[..., None] * frequencies                      # (..., 2, bands)
+    return torch.cat([angles.sin(), angles.cos()], dim=-1).flatten(-2)
+
+
+class PointHead(nn.Module):
+    """Per candidate token and hand: a logit (which candidate) and an offset from the candidate's pixel to
+    the point, in units of `offset_scale_px` pixels."""
+
+    def __init__(self, dim: int, hands: int = 2, offset_scale_px: float = 16.0):
+        super().__init__()
+        self.hands, self.offset_scale_px = hands, offset_scale_px
+        self.norm = nn.LayerNorm(dim)
+        self.logits = nn.Linear(dim, hands)
+        self.offsets = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, 2 * hands))
+
+    def forward(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """tokens (B, C, D) -> logits (B, hands, C), offsets (B, hands, C, 2) in pixels."""
+        x = self.norm(tokens)
+        batch, candidates, _ = x.shape
+        offsets = self.offsets(x).view(batch, candidates, self.hands, 2).permute(0, 2, 1, 3)
+        return self.logits(x).transpose(1, 2), offsets * self.offset_scale_px
+
+
+def choose_points(logits: torch.Tensor, offsets: torch.Tensor, anchors_px: torch.Tensor,
+                  valid: torch.Tensor) -> torch.Tensor:
+    """The point of each hand: its best valid candidate's pixel plus that candidate's offset, (B, hands, 2)."""
+    logits = logits.masked_fill(~valid[:, None, :], float("-inf"))
+    best = logits.argmax(dim=-1)                                              # (B, hands)
+    anchor = torch.gather(anchors_px, 1, best[..., None].expand(-1, -1, 2))   # (B, hands, 2)
+    offset = torch.gather(offsets, 2, best[..., None, None].expand(-1, -1, 1, 2)).squeeze(2)
+    return anchor + offset
+
+
+def point_loss(logits: torch.Tensor, offsets: torch.Tensor, anchors_px: torch.Tensor, valid: torch.Tensor,
+               targets_px: torch.Tensor, sigma_px: float, offset_scale_px: float) -> torch.Tensor:
+    """Per sample and hand (B, hands): cross-entropy against a Gaussian over candidates around the target
+    (sigma_px), plus the offsets' smooth L1 error weighted by that Gaussian, so the candidates the head is
+    likely to choose learn to reach the exact point."""
+    distance2 = ((anchors_px[:, None, :, :] - targets_px[:, :, None, :]) ** 2).sum(-1)   # (B, hands, C)
+    weights = torch.where(valid[:, None, :], -distance2 / (2 * sigma_px ** 2), torch.full_like(distance2, -1e9))
+    soft_target = weights.softmax(dim=-1)
+    log_p = logits.masked_fill(~valid[:, None, :], -1e9).log_softmax(dim=-1)
+    cross_entropy = -(soft_target * log_p).sum(-1)
+    wanted = (targets_px[:, :, None, :] - anchors_px[:, None, :, :]) / offset_scale_px
+    error = F.smooth_l1_loss(offsets / offset_scale_px, wanted, reduction="none", beta=0.05).sum(-1)
+    return cross_entropy + 10.0 * (soft_target * error).sum(-1)

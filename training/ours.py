@@ -1,0 +1,289 @@
+"""Training `ours` and `ours-nograph` by behaviour cloning on oracle demonstrations.
+
+    bench train --policy ours --data data/demos --gnn data/checkpoints/edge_gnn.pt --out data/checkpoints/ours.pt
+
+1. Samples (training.samples) are split by instance into training and validation.
+2. Every training sample is seen under `variants` fixed augmentations (the first the identity), drawn
+   once from the seed: the images, targets and (for `ours`) the graphs and the frozen GNN's node features
+   are computed once, so an epoch costs only the Transformer.
+3. The loop (training.loop) minimises the pick and place losses (policies.shared.blocks.point_loss; for
+   a two-handed step the better of the two hand assignments, since the primitive gives each pick to the
+   nearer hand) and the two-handed BCE.
+4. The classifiers (`success`, the paper's, and `completes`) are then trained on the frozen network's head
+   tokens: before a sub-task's step the instruction is not done, after its last step it is.
+5. The checkpoint carries the configuration, the dataset hash, the simulator, the text encoder, the
+   validation metrics and the training's own record.
+"""
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from policies.learned.ours.configuration import OursConfig, preset
+from policies.learned.ours.modeling import (OursModel, choose_points, graph_arrays, image_channels, lift_pixel,
+                                            round_to_half, save_checkpoint)
+from policies.shared.blocks import point_loss
+from training.demos import dataset_files, dataset_hash, read_demonstrations
+from training.loop import LoopConfig, plot_log, train
+from training.samples import Sample, split_samples, transforms_for, view
+
+GRASP_THRESHOLD_M = 0.02    # tasks.primitive.PrimitiveConfig: the gripper takes the nearest vertex within this
+
+
+class Tensors:
+    """A set of network inputs and targets, one row per (sample, variant)."""
+
+    def __init__(self, rows: dict[str, torch.Tensor], text: torch.Tensor, text_mask: torch.Tensor):
+        self.rows, self.text, self.text_mask = rows, text, text_mask
+
+    def __len__(self) -> int:
+        return len(self.rows["image"])
+
+    def inputs(self, index: torch.Tensor) -> dict[str, torch.Tensor]:
+        rows = self.rows
+        words = rows["text_index"][index]
+        batch = {"image": rows["image"][index].float(), "text": self.text[words], "text_mask": self.text_mask[words]}
+        if "node_features" in rows:
+            batch.update(node_features=rows["node_features"][index].float(), node_uv=rows["node_uv"][index],
+                         node_valid=rows["node_valid"][index])
+        return batch
+
+
+def _text_table(samples: list[Sample], encoder) -> tuple[dict[str, int], torch.Tensor, torch.Tensor]:
+    texts = sorted({s.instruction for s in samples})
+    tokens, mask = encoder.encode_batch(texts)
+    return {t: i for i, t in enumerate(texts)}, torch.from_numpy(tokens), torch.from_numpy(mask)
+
+
+def build_tensors(samples: list[Sample], config: OursConfig, variants: int, seed: int, encoder, gnn,
+                  after: bool = False) -> Tensors:
+    """Inputs and targets of every sample under `variants` augmentations (the first: none); with `after`,
+    the observations after each step instead (for the success classifier, one variant)."""
+    from policies.shared.edge_gnn import graph_batch
+
+    index, text, text_mask = _text_table(samples, encoder)
+    transforms = transforms_for(variants, seed, samples[0].depth.shape[0])
+    rows: dict[str, list] = {k: [] for k in ("image", "text_index", "pick_px", "place_px", "hands", "completes",
+                                             "success", "node_uv", "node_valid", "graphs")}
+    scale = config.image_size / samples[0].camera.width
+    from policies.shared.observation import image_input
+
+    for sample in samples:
+        for transform in transforms:
+            seen = view(sample, transform, after=after)
+            image = image_input(seen, config.image_size)
+            rows["image"].append(torch.from_numpy(image_channels(image.heights, image.mask)).half())
+            rows["text_index"].append(index[sample.instruction])
+            rows["pick_px"].append(np.nan_to_num(seen.pick_px * scale, nan=0.0))
+            rows["place_px"].append(np.nan_to_num(seen.place_px * scale, nan=0.0))
+            rows["hands"].append(2 if sample.two_handed else 1)
+            rows["completes"].append(sample.completes and not after)
+            rows["success"].append(after and sample.completes)
+            if config.use_graph:
+                graph, node_uv = graph_arrays(seen.points, seen.camera, config.nodes, config.image_size)
+                rows["graphs"].append(graph)
+                rows["node_uv"].append(node_uv)
+                rows["node_valid"].append(graph.valid)
+    out = {"image": torch.stack(rows["image"]), "text_index": torch.tensor(rows["text_index"]),
+           "pick_px": torch.tensor(np.asarray(rows["pick_px"]), dtype=torch.float32),
+           "place_px": torch.tensor(np.asarray(rows["place_px"]), dtype=torch.float32),
+           "hands": torch.tensor(rows["hands"]), "completes": torch.tensor(rows["completes"], dtype=torch.float32),
+           "success": torch.tensor(rows["success"], dtype=torch.float32)}
+    if config.use_graph:
+        features = []
+        with torch.inference_mode():
+            for first in range(0, len(rows["graphs"]), 64):
+                features.append(gnn.node_features(graph_batch(rows["graphs"][first:first + 64])).half())
+        out.update(node_features=torch.cat(features), node_uv=torch.tensor(np.asarray(rows["node_uv"])),
+                   node_valid=torch.tensor(np.asarray(rows["node_valid"])))
+    return Tensors(out, text, text_mask)
+
+
+def action_loss(out: dict[str, torch.Tensor], pick_px: torch.Tensor, place_px: torch.Tensor, hands: torch.Tensor,
+                config: OursConfig) -> tuple[torch.Tensor, dict[str, float]]:
+    """Pick and place losses under the better hand assignment, plus the two-handed BCE; batch means."""
+    def per_hand(pick: torch.Tensor, place: torch.Tensor) -> torch.Tensor:
+        return (point_loss(out["pick_logits"].float(), out["pick_offsets"].float(), out["pick_anchors"],
+                           out["pick_valid"], pick, config.pick_sigma_px, 16.0)
+                + point_loss(out["place_logits"].float(), out["place_offsets"].float(), out["place_anchors"],
+                             out["place_valid"], place, config.place_sigma_px, 16.0))
+
+    straight = per_hand(pick_px, place_px)                       # (B, 2)
+    swapped = per_hand(pick_px.flip(1), place_px.flip(1))
+    two = hands == 2
+    action = torch.where(two, torch.minimum(straight.sum(1), swapped.sum(1)), straight[:, 0])
+    two_handed = F.binary_cross_entropy_with_logits(out["two_handed"].float(), two.float())
+    loss = action.mean() + two_handed
+    return loss, {"action": float(action.mean()), "two_handed": float(two_handed)}
+
+
+def _metres_per_pixel(sample: Sample, image_size: int) -> float:
+    camera = sample.camera
+    return float(camera.position[2] / camera.focal_px) * camera.width / image_size
+
+
+def evaluate_actions(model: OursModel, tensors: Tensors, samples: list[Sample], variants: int,
+                     pick_offset: bool = True) -> dict[str, float]:
+    """Validation metrics on the un-augmented variant of every sample: pick within 1 cm, picks that take
+    the oracle's vertex, place error (mm), two-handed accuracy."""
+    config = model.config
+    rows = torch.arange(len(samples)) * variants
+    predictions = []
+    with torch.inference_mode():
+        for first in range(0, len(rows), 64):
+            index = rows[first:first + 64]
+            out = model(**tensors.inputs(index))
+            offsets = out["pick_offsets"] if pick_offset else torch.zeros_like(out["pick_offsets"])
+            predictions.append((choose_points(out["pick_logits"], offsets, out["pick_anchors"], out["pick_valid"]),
+                                choose_points(out["place_logits"], out["place_offsets"], out["place_anchors"],
+                                              out["place_valid"]), out["two_handed"] > 0))
+    picks = torch.cat([p[0] for p in predictions]).double().numpy()
+    places = torch.cat([p[1] for p in predictions]).double().numpy()
+    two_handed = torch.cat([p[2] for p in predictions]).numpy()
+    pick_mm, place_mm, vertex_hits, hands = [], [], [], 0
+    for k, sample in enumerate(samples):
+        scale = sample.camera.width / config.image_size
+        mpp = _metres_per_pixel(sample, config.image_size) * 1000.0
+        used = 2 if sample.two_handed else 1
+        target_pick, target_place = sample.pick_px[:used], sample.place_px[:used]
+        orders = [(0, 1), (1, 0)] if used == 2 else [(0,)]
+        best = min(orders, key=lambda o: np.linalg.norm(picks[k][list(o)] * scale - target_pick, axis=1).sum()
+                   + np.linalg.norm(places[k][list(o)] * scale - target_place, axis=1).sum())
+        for hand, slot in enumerate(best):
+            pick_mm.append(np.linalg.norm(picks[k][slot] * scale - target_pick[hand]) * mpp / scale)
+            place_mm.append(np.linalg.norm(places[k][slot] * scale - target_place[hand]) * mpp / scale)
+            world = lift_pixel(picks[k][slot] * scale, sample.depth, sample.mask, sample.camera)
+            distance = np.linalg.norm(sample.particles - world, axis=1)
+            taken = int(np.argmin(distance)) if distance.min() <= GRASP_THRESHOLD_M else -1
+            vertex_hits.append(taken == int(sample.grasped_vertex[hand]))
+            hands += 1
+    pick_mm, place_mm = np.asarray(pick_mm), np.asarray(place_mm)
+    return {"pick_within_1cm": float(np.mean(pick_mm <= 10.0)), "pick_takes_oracle_vertex": float(np.mean(vertex_hits)),
+            "pick_error_mm_median": float(np.median(pick_mm)), "place_error_mm_median": float(np.median(place_mm)),
+            "place_within_5mm": float(np.mean(place_mm <= 5.0)),
+            "two_handed_accuracy": float(np.mean(two_handed == np.array([s.two_handed for s in samples]))),
+            "hands": hands}
+
+
+def train_classifiers(model: OursModel, before: Tensors, after: Tensors, train_count: int, epochs: int = 200,
+                      seed: int = 0) -> dict[str, float]:
+    """The success and completes classifiers on the frozen network's head tokens (the first `train_count`
+    rows of each set are training rows, the rest validation); returns their validation accuracies."""
+    with torch.inference_mode():
+        pooled = {name: torch.cat([model(**tensors.inputs(torch.arange(i, min(i + 64, len(tensors)))))["pooled"]
+                                   for i in range(0, len(tensors), 64)]) for name, tensors in
+                  (("before", before), ("after", after))}
+    features = torch.cat([pooled["before"], pooled["after"]]).clone()
+    success = torch.cat([before.rows["success"], after.rows["success"]])
+    completes = torch.cat([before.rows["completes"], after.rows["completes"]])
+    has_completes = torch.cat([torch.ones(len(before)), torch.zeros(len(after))]).bool()
+    is_train = torch.cat([torch.arange(len(before)) < train_count, torch.arange(len(after)) < train_count])
+    heads = [model.success, model.completes]
+    for head in heads:
+        head.requires_grad_(True)
+    optimiser = torch.optim.Adam([p for h in heads for p in h.parameters()], lr=1e-3)
+    generator = torch.Generator().manual_seed(seed)
+    train_rows = torch.nonzero(is_train).squeeze(1)
+    for _ in range(epochs):
+        for rows in train_rows[torch.randperm(len(train_rows), generator=generator)].split(64):
+            logits = model.classifiers(features[rows])
+            loss = F.binary_cross_entropy_with_logits(logits["success"], success[rows])
+            keep = has_completes[rows]
+            if keep.any():
+                loss = loss + F.binary_cross_entropy_with_logits(logits["completes"][keep], completes[rows][keep])
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+    with torch.no_grad():
+        logits = model.classifiers(features[~is_train])
+        held = ~is_train
+        success_accuracy = ((logits["success"] > 0).float() == success[held]).float().mean()
+        keep = has_completes[held]
+        completes_accuracy = ((logits["completes"][keep] > 0).float() == completes[held][keep]).float().mean()
+    return {"success_accuracy": float(success_accuracy), "completes_accuracy": float(completes_accuracy),
+            "success_examples": int(held.sum())}
+
+
+def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "cpu", gnn_path: str | None = None,
+               epochs: int = 60, variants: int = 8, batch_size: int = 32, lr: float = 3e-4, seed: int = 0,
+               threads: int = 2, demos: int | None = None, holdout_every: int = 10, quiet: bool = False,
+               command: str = "") -> dict[str, Any]:
+    """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png)."""
+    from policies.shared.edge_gnn import load_edge_gnn
+    from policies.shared.text import load_text_encoder
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(seed)   # parameter initialisation; the loop seeds its own generators
+    started = time.perf_counter()
+    config = preset(config_name, use_graph)
+    files = dataset_files(data)
+    demonstrations = [d for path in files for d in read_demonstrations(path, demos)]
+    per_family = {f: sum(d.family == f for d in demonstrations) for f in dict.fromkeys(d.family for d in demonstrations)}
+    train_samples, validation_samples = split_samples(demonstrations, holdout_every)
+    del demonstrations
+    gnn = None
+    if use_graph:
+        if gnn_path is None:
+            raise ValueError("`ours` needs the trained edge GNN: pass --gnn FILE (bench train --policy edge-gnn)")
+        gnn = load_edge_gnn(gnn_path)
+        if gnn.config["nodes"] != config.nodes:
+            raise ValueError(f"the edge GNN {gnn_path} was trained for K = {gnn.config['nodes']} nodes, the {config_name} "
+                             f"configuration has K = {config.nodes}")
+    encoder = load_text_encoder(config.text_encoder)
+    train_tensors = build_tensors(train_samples, config, variants, seed, encoder, gnn)
+    validation_tensors = build_tensors(validation_samples, config, 1, seed, encoder, gnn)
+    prepared_s = time.perf_counter() - started
+    model = OursModel(config, gnn)
+    for head in (model.success, model.completes):
+        head.requires_grad_(False)
+    out_path = Path(out)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    identity = {"config": config.to_dict(), "dataset": dataset_hash(files), "variants": variants,
+                "holdout_every": holdout_every,
+                "demos_per_family": per_family, "gnn": None if gnn_path is None else Path(gnn_path).name}
+
+    def loss_fn(batch: torch.Tensor):
+        rows = train_tensors.rows
+        return action_loss(model(**train_tensors.inputs(batch)), rows["pick_px"][batch], rows["place_px"][batch],
+                           rows["hands"][batch], config)
+
+    loop = LoopConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed)
+    log = train(model, len(train_tensors), loss_fn,
+                lambda: evaluate_actions(model, validation_tensors, validation_samples, 1),
+                loop, out_path.with_suffix(".state"), out_path.with_suffix(".log.jsonl"), identity, quiet)
+    model.eval()
+    round_to_half(model)
+    all_samples = train_samples + validation_samples
+    before = build_tensors(all_samples, config, 1, seed, encoder, gnn)
+    after = build_tensors(all_samples, config, 1, seed, encoder, gnn, after=True)
+    classifiers = train_classifiers(model, before, after, len(train_samples), seed=seed)
+    metrics = {**evaluate_actions(model, validation_tensors, validation_samples, 1), **classifiers,
+               "node_argmax": evaluate_actions(model, validation_tensors, validation_samples, 1, pick_offset=False)}
+    training_s = time.perf_counter() - started
+    metadata = {"policy": "ours" if use_graph else "ours-nograph", "config_name": config_name,
+                "demos_per_family": min(per_family.values()), "demos": per_family, "dataset_hash": identity["dataset"],
+                "simulator": _simulator_of(files[0]), "text_encoder": config.text_encoder,
+                "text_encoder_name": encoder.name, "validation": metrics, "training_samples": len(train_samples),
+                "validation_samples": len(validation_samples), "variants": variants, "loop": asdict(loop),
+                "seconds": round(training_s, 1), "preparation_seconds": round(prepared_s, 1), "threads": threads,
+                "cpu": platform.processor() or platform.machine(), "command": command,
+                "gnn": identity["gnn"], "torch": str(torch.__version__)}
+    save_checkpoint(out_path, model, metadata, half=True)
+    plot_log(log, out_path.with_suffix(".png"), f"{metadata['policy']} ({config_name})")
+    out_path.with_suffix(".json").write_text(json.dumps(metadata, indent=2) + "\n")
+    return metadata
+
+
+def _simulator_of(path: Path) -> str:
+    import h5py
+
+    with h5py.File(path, "r") as handle:
+        return str(handle.attrs["simulator"])

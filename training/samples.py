@@ -1,0 +1,130 @@
+"""Training samples from demonstrations, and their augmentation: what every image-based policy learns from.
+
+A sample is one policy step of a demonstration: the observation before it (depth, mask, camera), the
+instruction, each hand's pick and place in pixels, whether both hands acted, whether the step completed
+its sub-task, and the observation after it (for the success classifier).
+
+Augmentation is a small rotation and shift of the image plane about its centre, applied to everything at
+once: the depth image and mask are resampled (nearest pixel, so no depth is invented across an edge), the
+targets' pixels move with them, and a policy that builds a graph builds it from the augmented depth, so
+image, graph and labels always agree (the paper's public code rotated the image only).
+"""
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from tasks.camera import CameraInfo, visible_point_cloud
+from training.demos import Demonstration
+
+VALIDATION_EVERY = 10      # by default instances i with i % 10 == 9 are held out, in every family
+
+
+@dataclass(frozen=True)
+class Sample:
+    family: str
+    instance: int
+    step: int
+    camera: CameraInfo
+    depth: np.ndarray          # (H, W) float32 metres, before the step
+    mask: np.ndarray           # (H, W) bool
+    after_depth: np.ndarray    # the observation after the step
+    after_mask: np.ndarray
+    instruction: str
+    pick_px: np.ndarray        # (2, 2) per hand (u, v); hand 1 NaN when one-handed
+    place_px: np.ndarray
+    two_handed: bool
+    completes: bool            # the step completes its sub-task
+    particles: np.ndarray      # (N, 3) the true cloth before the step (to check which vertex a pick takes)
+    grasped_vertex: np.ndarray  # (2,) the oracle's vertices
+
+
+def is_validation(instance: int, every: int = VALIDATION_EVERY) -> bool:
+    return instance % every == every - 1
+
+
+def samples_of(demo: Demonstration) -> list[Sample]:
+    return [Sample(demo.family, demo.instance, t, demo.camera, demo.depth_m[t], demo.mask[t], demo.depth_m[t + 1],
+                   demo.mask[t + 1], demo.instruction[t], demo.pick_px[t], demo.place_px[t], bool(demo.two_handed[t]),
+                   bool(demo.done[t]), demo.particles[t], demo.grasped_vertex[t])
+            for t in demo.policy_steps()]
+
+
+def split_samples(demos: Iterable[Demonstration], every: int = VALIDATION_EVERY) -> tuple[list[Sample], list[Sample]]:
+    """(training, validation) samples, every `every`-th instance held out, so no cloth is in both."""
+    train, validation = [], []
+    for demo in demos:
+        (validation if is_validation(demo.instance, every) else train).extend(samples_of(demo))
+    if not train or not validation:
+        raise ValueError(f"{len(train)} training and {len(validation)} validation samples: every {every}th "
+                         f"instance is held out, so each family needs at least {every} demonstrations")
+    return train, validation
+
+
+@dataclass(frozen=True)
+class PlaneTransform:
+    """uv' = R(angle) (uv - centre) + centre + shift, in pixels (image coordinates)."""
+    angle_rad: float
+    shift_px: tuple[float, float]
+    centre_px: float
+
+    def apply(self, uv: np.ndarray) -> np.ndarray:
+        c, s = np.cos(self.angle_rad), np.sin(self.angle_rad)
+        rotation = np.array([[c, -s], [s, c]])
+        return (np.asarray(uv) - self.centre_px) @ rotation.T + self.centre_px + np.asarray(self.shift_px)
+
+    def warp(self, image: np.ndarray, fill: float) -> np.ndarray:
+        """The image as seen after the transform (each output pixel takes its source's nearest pixel)."""
+        size = image.shape[0]
+        v, u = np.mgrid[0:size, 0:size].astype(np.float64)
+        c, s = np.cos(self.angle_rad), np.sin(self.angle_rad)
+        du, dv = u - self.centre_px - self.shift_px[0], v - self.centre_px - self.shift_px[1]
+        source_u = np.rint(c * du + s * dv + self.centre_px).astype(int)     # the inverse rotation
+        source_v = np.rint(-s * du + c * dv + self.centre_px).astype(int)
+        inside = (source_u >= 0) & (source_u < size) & (source_v >= 0) & (source_v < size)
+        out = np.full_like(image, fill)
+        out[inside] = image[source_v[inside], source_u[inside]]
+        return out
+
+
+def draw_transform(rng: np.random.Generator, size: int, max_angle_deg: float, max_shift_px: float) -> PlaneTransform:
+    return PlaneTransform(float(np.radians(rng.uniform(-max_angle_deg, max_angle_deg))),
+                          (float(rng.uniform(-max_shift_px, max_shift_px)), float(rng.uniform(-max_shift_px, max_shift_px))),
+                          (size - 1) / 2)
+
+
+@dataclass(frozen=True)
+class View:
+    """One (possibly augmented) observation and its targets."""
+    depth: np.ndarray
+    mask: np.ndarray
+    camera: CameraInfo
+    pick_px: np.ndarray
+    place_px: np.ndarray
+
+    @property
+    def points(self) -> np.ndarray:
+        return visible_point_cloud(self.camera, self.depth, self.mask)
+
+    @property
+    def heights(self) -> np.ndarray:
+        return np.where(self.mask, np.clip(self.camera.position[2] - self.depth, 0.0, None), 0.0).astype(np.float32)
+
+
+def view(sample: Sample, transform: PlaneTransform | None = None, after: bool = False) -> View:
+    depth, mask = (sample.after_depth, sample.after_mask) if after else (sample.depth, sample.mask)
+    if transform is None or (transform.angle_rad == 0.0 and transform.shift_px == (0.0, 0.0)):
+        return View(depth, mask, sample.camera, sample.pick_px, sample.place_px)
+    table = float(sample.camera.position[2])
+    return View(transform.warp(depth, table), transform.warp(mask, False), sample.camera,
+                transform.apply(sample.pick_px), transform.apply(sample.place_px))
+
+
+def transforms_for(count: int, seed: int, size: int, max_angle_deg: float = 10.0,
+                   max_shift_px: float = 8.0) -> Sequence[PlaneTransform]:
+    """`count` transforms, the first the identity, drawn from their own seeded generator."""
+    rng = np.random.Generator(np.random.PCG64(seed))
+    return [PlaneTransform(0.0, (0.0, 0.0), (size - 1) / 2)] + [
+        draw_transform(rng, size, max_angle_deg, max_shift_px) for _ in range(count - 1)]
