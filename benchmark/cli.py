@@ -129,6 +129,19 @@ def _parser() -> argparse.ArgumentParser:
                          help="hold out every Nth instance of each family for validation (default 10)")
     trainer.add_argument("--quiet", action="store_true", help="no progress bar")
 
+    predict = commands.add_parser("predict", help="one action of a policy for a depth image from a top-down camera, "
+                                                  "printed and drawn")
+    predict.add_argument("--policy", required=True, help="a policy that acts on images, e.g. ours")
+    predict.add_argument("--checkpoint", default=None, help="default: the checkpoint the policy ships with")
+    predict.add_argument("--depth", required=True, help="depth image: .npy (metres) or 16-bit .png (millimetres)")
+    predict.add_argument("--instruction", required=True, help='e.g. "fold the top left corner to the centre"')
+    predict.add_argument("--intrinsics", default=None, metavar="FX,FY,CX,CY",
+                         help="the camera's pinhole intrinsics in pixels (default: the benchmark camera's, 48 deg)")
+    predict.add_argument("--table-depth", type=float, default=None,
+                         help="metres from the camera to the table (default: the depth most of the image shows)")
+    predict.add_argument("--out", default="prediction.png", help="picture of the action (default prediction.png)")
+    predict.add_argument("--policy-arg", action="append", default=[], metavar="KEY=VALUE", type=_key_value)
+
     speed = commands.add_parser("speed", help="simulator speed per family and mode")
     speed.add_argument("--families", type=_csv, default=FAMILY_IDS, help="comma-separated (default: all five)")
     speed.add_argument("--modes", type=_csv, default=MODES, help="comma-separated (default: arm,picker)")
@@ -298,6 +311,24 @@ def _collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _predict(args: argparse.Namespace) -> int:
+    from benchmark.predict import Intrinsics, PredictError, draw, predict, read_depth
+    from benchmark.run.options import RunError, checked_checkpoint, load_checked_policy
+
+    try:
+        intrinsics = Intrinsics.parse(args.intrinsics) if args.intrinsics else None
+        depth = read_depth(args.depth)
+        policy = load_checked_policy(args.policy, checked_checkpoint(args.policy, args.checkpoint),
+                                     tuple(args.policy_arg))
+        result = predict(policy, depth, args.instruction, intrinsics, args.table_depth)
+    except (PredictError, RunError) as error:
+        raise UsageError(str(error)) from None
+    draw(depth, result, args.out)
+    print(json.dumps(result, indent=2))
+    print(f"picture: {args.out}")
+    return 0
+
+
 TRAINABLE = ("edge-gnn", "ours", "ours-nograph")
 
 
@@ -378,6 +409,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _collect(args)
         if args.command == "train":
             return _train(args, command)
+        if args.command == "predict":
+            return _predict(args)
         return _speed(args)
     except UsageError as error:
         print(f"bench {args.command}: error: {error}", file=sys.stderr)

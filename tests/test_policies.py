@@ -7,7 +7,7 @@ import pytest
 
 from benchmark.run.provenance import policy_code
 from policies.base import Policy, PolicyInfo, PolicyLoadError, module_files
-from policies.registry import available, load_policy, resolve
+from policies.registry import available, load_policy, packaged_checkpoint, resolve
 from policies.shared.graph import visible_graph, voxel_centres
 from policies.shared.observation import image_input
 
@@ -21,8 +21,13 @@ def test_every_registered_policy_keeps_the_contract(name: str) -> None:
     for module in cls.source_modules():
         assert module_files(module), f"{name}: source module {module} has no files"
     if cls.needs_checkpoint:
-        with pytest.raises(PolicyLoadError, match="needs --checkpoint"):
-            load_policy(name)
+        if packaged_checkpoint(name) is None:
+            with pytest.raises(PolicyLoadError, match="needs --checkpoint"):
+                load_policy(name)
+            return
+        policy = load_policy(name)          # the checkpoint it ships with
+        assert policy.info().demos and policy.info().text_encoder
+        assert hasattr(policy.torch_module(), "parameters")
         return
     policy = load_policy(name)
     assert isinstance(policy.info(), PolicyInfo)

@@ -87,7 +87,7 @@ def train(model: torch.nn.Module, items: int, loss_fn: Callable[[torch.Tensor], 
                 torch.nn.utils.clip_grad_norm_(parameters, config.grad_clip)
                 optimiser.step()
                 scheduler.step()
-                for key, value in {"loss": float(loss), **parts}.items():
+                for key, value in {"loss": loss.item(), **parts}.items():
                     sums[key] = sums.get(key, 0.0) + float(value) * len(batch)
             entry = {"epoch": epoch + 1, "seconds": round(time.perf_counter() - started, 2),
                      "lr": scheduler.get_last_lr()[0], **{k: v / items for k, v in sums.items()}}

@@ -122,7 +122,7 @@ def action_loss(out: dict[str, torch.Tensor], pick_px: torch.Tensor, place_px: t
     action = torch.where(two, torch.minimum(straight.sum(1), swapped.sum(1)), straight[:, 0])
     two_handed = F.binary_cross_entropy_with_logits(out["two_handed"].float(), two.float())
     loss = action.mean() + two_handed
-    return loss, {"action": float(action.mean()), "two_handed": float(two_handed)}
+    return loss, {"action": action.mean().item(), "two_handed": two_handed.item()}
 
 
 def _metres_per_pixel(sample: Sample, image_size: int) -> float:

@@ -1,0 +1,241 @@
+"""The learned policies' pipeline: demonstrations (write, verify, resume, corruption), consistent
+augmentation, the network's losses and decoding, training (deterministic, resumable), checkpoints
+(round trip, corrupt or mismatched files), `bench predict`, and one `bench run` episode of a trained model.
+
+A small collection (three picker-mode demonstrations each of the corner and half folds) is made once per
+session; the training runs here last one or two epochs, to test the mechanics, not the accuracy.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from benchmark.cli import main
+from policies.base import PolicyLoadError
+from policies.learned.ours.configuration import OursConfig
+from policies.learned.ours.modeling import OursModel, read_checkpoint
+from policies.shared.blocks import choose_points, point_loss
+from training.demos import DemoFileError, collect, demo_path, read_demonstrations, verify
+from training.samples import PlaneTransform, split_samples, view
+
+TINY = OursConfig(use_graph=False, dim=32, depth=1, heads=2, nodes=16)
+
+
+@pytest.fixture(scope="session")
+def demos(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("demos")
+    collect(out, 3, ("corner", "half"), mode="picker", workers=2, quiet=True)
+    return out
+
+
+def test_a_collection_reads_back_verified_and_resumes(demos: Path, tmp_path: Path) -> None:
+    assert verify(demos, ("corner", "half")) == {"corner": 3, "half": 3}
+    demo = next(read_demonstrations(demo_path(demos, "half")))
+    steps = demo.steps
+    assert demo.depth_m.shape == (steps + 1, 224, 224) and demo.particles.shape[0] == steps + 1
+    # The half fold's first step is two-handed: both hands' picks are the oracle's keypoints.
+    assert demo.two_handed[0] and np.isfinite(demo.pick[0]).all() and (demo.grasped_vertex[0] >= 0).all()
+    assert set(demo.actor) <= {"policy", "oracle"} and demo.done[-1]
+    assert np.allclose(demo.pick_px[0], demo.camera.world_to_pixel(demo.pick[0]))
+    # An interrupted demonstration (not marked complete) is rewritten by the next collection.
+    import h5py
+    import shutil
+
+    copy = tmp_path / "demos"
+    shutil.copytree(demos, copy)
+    with h5py.File(demo_path(copy, "corner"), "a") as handle:
+        handle["data/demo_2"].attrs["complete"] = False
+    with pytest.raises(DemoFileError, match="demo_2: incomplete"):
+        verify(copy, ("corner",))
+    collect(copy, 3, ("corner",), mode="picker", workers=1, quiet=True)
+    assert verify(copy, ("corner",)) == {"corner": 3}
+
+
+def test_altered_and_truncated_files_are_reported_with_path_and_index(demos: Path, tmp_path: Path) -> None:
+    import h5py
+    import shutil
+
+    altered = tmp_path / "altered"
+    shutil.copytree(demos, altered)
+    with h5py.File(demo_path(altered, "half"), "a") as handle:
+        handle["data/demo_1/pick"][0, 0, 0] += 0.01
+    with pytest.raises(DemoFileError, match=r"half\.hdf5 demonstration demo_1: .*checksum"):
+        verify(altered, ("half",))
+    truncated = tmp_path / "truncated"
+    truncated.mkdir()
+    data = demo_path(demos, "corner").read_bytes()
+    demo_path(truncated, "corner").write_bytes(data[: len(data) // 2])
+    with pytest.raises(DemoFileError, match=r"corner\.hdf5: not a readable HDF5 file"):
+        verify(truncated, ("corner",))
+
+
+def test_augmentation_moves_image_and_targets_together(demos: Path) -> None:
+    train, _ = split_samples(read_demonstrations(demo_path(demos, "corner")), every=3)
+    sample = train[0]
+    transform = PlaneTransform(np.radians(8.0), (5.0, -3.0), (224 - 1) / 2)
+    moved = view(sample, transform)
+    # The pixel under the target keeps its content: the warped mask at the moved pick equals the original's.
+    for original, new in ((sample.pick_px[0], moved.pick_px[0]), (sample.place_px[0], moved.place_px[0])):
+        u, v = np.rint(original).astype(int)
+        nu, nv = np.rint(new).astype(int)
+        assert abs(float(moved.depth[nv, nu]) - float(sample.depth[v, u])) < 0.004
+    assert abs(int(moved.mask.sum()) - int(sample.mask.sum())) < 0.03 * sample.mask.sum()
+
+
+def test_the_chosen_point_is_the_best_candidate_plus_its_offset() -> None:
+    logits = torch.tensor([[[0.0, 3.0, 1.0]]])
+    offsets = torch.tensor([[[[9.0, 9.0], [1.5, -2.0], [7.0, 7.0]]]])
+    anchors = torch.tensor([[[0.0, 0.0], [10.0, 20.0], [30.0, 30.0]]])
+    valid = torch.tensor([[True, True, True]])
+    assert choose_points(logits, offsets, anchors, valid).tolist() == [[[11.5, 18.0]]]
+    valid = torch.tensor([[True, False, True]])
+    assert choose_points(logits, offsets, anchors, valid).tolist() == [[[37.0, 37.0]]]
+    # The loss is lowest when the logits and the offset both point at the target.
+    target = torch.tensor([[[11.5, 18.0]]])
+    good = point_loss(logits, offsets, anchors, torch.ones(1, 3, dtype=torch.bool), target, 6.0, 16.0)
+    worse = point_loss(logits, offsets + 4.0, anchors, torch.ones(1, 3, dtype=torch.bool), target, 6.0, 16.0)
+    assert float(good) < float(worse)
+
+
+def test_a_two_handed_loss_does_not_depend_on_the_order_of_the_hands() -> None:
+    from training.ours import action_loss
+
+    torch.manual_seed(0)
+    model = OursModel(TINY).eval()
+    batch = {"image": torch.rand(2, 2, 224, 224), "text": torch.rand(2, 32, 384), "text_mask": torch.ones(2, 32, dtype=torch.bool)}
+    out = model(**batch)
+    pick, place = torch.rand(2, 2, 2) * 224, torch.rand(2, 2, 2) * 224
+    hands = torch.tensor([2, 2])
+    straight, _ = action_loss(out, pick, place, hands, TINY)
+    swapped, _ = action_loss(out, pick.flip(1), place.flip(1), hands, TINY)
+    assert torch.allclose(straight, swapped)
+
+
+def _train(demos: Path, out: Path, epochs: int = 1) -> dict:
+    from training.ours import train_ours
+
+    return train_ours(str(demos), str(out), use_graph=False, config_name="cpu", epochs=epochs, variants=1,
+                      batch_size=8, threads=1, holdout_every=3, quiet=True)
+
+
+@pytest.fixture(scope="session")
+def checkpoint(demos: Path, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("ckpt") / "ours-nograph.pt"
+    _train(demos, out)
+    return out
+
+
+def test_training_is_deterministic_and_the_checkpoint_says_what_it_was_trained_on(
+        demos: Path, checkpoint: Path, tmp_path: Path) -> None:
+    again = tmp_path / "again.pt"
+    _train(demos, again)
+    first, second = read_checkpoint(checkpoint), read_checkpoint(again)
+    assert all(torch.equal(first["state_dict"][k], second["state_dict"][k]) for k in first["state_dict"])
+    meta = first["metadata"]
+    assert meta["demos"] == {"corner": 3, "half": 3} and meta["text_encoder_name"] == "all-minilm-l6-v2"
+    assert meta["simulator"].startswith("tasks.") and len(meta["dataset_hash"]) == 16
+    assert {"pick_within_1cm", "place_error_mm_median", "success_accuracy"} <= set(meta["validation"])
+    assert checkpoint.with_suffix(".png").is_file() and checkpoint.with_suffix(".log.jsonl").is_file()
+
+
+def test_an_interrupted_training_resumes_to_the_same_weights(demos: Path, checkpoint: Path, tmp_path: Path,
+                                                             monkeypatch) -> None:
+    import training.ours as ours
+    from training.loop import TrainingInterrupted
+
+    out = tmp_path / "resumed.pt"
+    real = ours.action_loss
+    calls = {"n": 0}
+
+    def interrupt_in_second_epoch(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:       # 10 training samples in batches of 8: the first batch of the second epoch
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ours, "action_loss", interrupt_in_second_epoch)
+    with pytest.raises(TrainingInterrupted, match="1 of 2 epochs are saved"):
+        _train(demos, out, epochs=2)
+    monkeypatch.setattr(ours, "action_loss", real)
+    _train(demos, out, epochs=2)
+    uninterrupted = tmp_path / "straight.pt"
+    _train(demos, uninterrupted, epochs=2)
+    a, b = read_checkpoint(out)["state_dict"], read_checkpoint(uninterrupted)["state_dict"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_bad_checkpoints_are_clear_errors(checkpoint: Path, tmp_path: Path) -> None:
+    from policies.registry import load_policy
+
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(checkpoint.read_bytes()[:1000])
+    with pytest.raises(PolicyLoadError, match="truncated or corrupt"):
+        load_policy("ours-nograph", str(truncated))
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.zeros(3)}, foreign)
+    with pytest.raises(PolicyLoadError, match="expected 'langfold-ours-1'"):
+        load_policy("ours-nograph", str(foreign))
+    with pytest.raises(PolicyLoadError, match="without graph tokens: load it as ours-nograph"):
+        load_policy("ours", str(checkpoint))
+
+
+def test_a_loaded_checkpoint_acts_as_it_did_when_saved(checkpoint: Path) -> None:
+    from policies.registry import load_policy
+    from tasks import suite
+
+    env = suite.load("corner/seen", mode="picker")
+    try:
+        observation = env.reset().observation
+    finally:
+        env.close()
+    first = load_policy("ours-nograph", str(checkpoint)).act(observation)
+    second = load_policy("ours-nograph", str(checkpoint)).act(observation)
+    assert np.array_equal(first.action.pick if hasattr(first.action, "pick") else first.action.first.pick,
+                          second.action.pick if hasattr(second.action, "pick") else second.action.first.pick)
+    assert 0.0 <= first.done <= 1.0
+
+
+def test_bench_predict_on_a_rendered_depth_png(checkpoint: Path, tmp_path: Path, capsys) -> None:
+    from PIL import Image
+
+    from benchmark.predict import save_depth_png
+    from tasks import suite
+
+    env = suite.load("corner/seen", mode="picker")
+    try:
+        observation = env.reset().observation
+    finally:
+        env.close()
+    depth_file, picture = tmp_path / "depth.png", tmp_path / "action.png"
+    save_depth_png(depth_file, observation.depth)
+    code = main(["predict", "--policy", "ours-nograph", "--checkpoint", str(checkpoint), "--depth", str(depth_file),
+                 "--instruction", "fold the top left corner to the centre", "--out", str(picture)])
+    assert code == 0
+    printed = capsys.readouterr().out
+    result = json.loads(printed[:printed.rindex("}") + 1])
+    assert result["table_depth_m"] == pytest.approx(0.8, abs=0.002)
+    assert result["cloth_pixels"] == pytest.approx(int(observation.mask.sum()), rel=0.01)
+    hand = result["hands"][0]
+    # The printed pixels are those of the given image: the world point projects back onto them.
+    assert np.allclose(observation.camera.world_to_pixel(np.asarray(hand["pick_m"])), hand["pick_px"], atol=0.2)
+    assert Image.open(picture).size[0] >= 224
+    assert main(["predict", "--policy", "oracle", "--depth", str(depth_file), "--instruction", "x",
+                 "--out", str(picture)]) == 2
+    assert "true cloth state" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_bench_run_evaluates_a_trained_checkpoint(checkpoint: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    code = main(["run", "--policy", "ours-nograph", "--checkpoint", str(checkpoint), "--families", "corner",
+                 "--splits", "seen", "--instances", "1", "--mode", "picker", "--workers", "1", "--out", str(out),
+                 "--reference-cache", "none", "--quiet"])
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["policy"] == "ours-nograph" and summary["rows"][0]["episodes"] == 1
+    assert summary["text_encoder"] == "all-minilm-l6-v2" and summary["demos"] == 3   # collected per family
+    assert summary["capacity"]["params_total"] > 0
