@@ -29,7 +29,7 @@ class Probe:
     options: tuple[tuple[str, str], ...]
     instances: int           # per cell, the issue's protocol
     minimum: float | None    # success rate that every cell must reach ...
-    maximum: float | None    # ... or must not exceed
+    maximum: float | None    # ... or must not exceed (neither: a ceiling that is measured, not judged)
 
     @property
     def label(self) -> str:
@@ -37,6 +37,8 @@ class Probe:
 
     @property
     def target(self) -> str:
+        if self.minimum is None and self.maximum is None:
+            return "measured"
         return f">= {100 * self.minimum:g} %" if self.minimum is not None else f"<= {100 * self.maximum:g} %"
 
     def meets(self, rate: float) -> bool:
@@ -50,6 +52,10 @@ PROBES: tuple[Probe, ...] = (
     Probe("skip", (), 20, None, 0.02),
     Probe("mirror", (), 20, None, 0.02),
     Probe("offset", (("offset_mm", "30"), ("direction", "along")), 20, None, 0.10),
+    # Ceilings of the learned policies' action spaces: the oracle's action as each can express it.
+    Probe("ceiling", (("action_space", "offset"),), 20, 0.98, None),
+    Probe("ceiling", (("action_space", "node"), ("nodes", "100")), 20, None, None),
+    Probe("ceiling", (("action_space", "patch"),), 20, None, None),
 )
 
 
@@ -114,8 +120,8 @@ def validity_tables(results: list[tuple[Probe, dict, Path]], options: ValidateOp
             paper_met = probe.meets(row["paper_success_rate"])
             all_met &= met
             rows.append([probe.label, probe.target, row["family"], row["split"],
-                         _cell(row["successes"], row["episodes"]), "yes" if met else "NO",
-                         _cell(row["paper_successes"], row["episodes"]), "yes" if paper_met else "no"])
+                         _cell(row["successes"], row["episodes"]), _met(probe, met, "NO"),
+                         _cell(row["paper_successes"], row["episodes"]), _met(probe, paper_met, "no")])
     rules = results[0][1]["rules"] if results else {}
     wall = sum(summary["throughput"]["wall_s"] for _, summary, _ in results)
     commands = dict.fromkeys(summary["command"] for _, summary, _ in results)
@@ -151,6 +157,12 @@ def overview_table(results: list[tuple[Probe, dict, Path]]) -> Table:
                      _cell(sum(r["paper_successes"] for r in cells), episodes)])
     return Table("Validity overview: per probe, the cells that meet the target under each rule", header, rows,
                  ["A cell is one (family, split); its target applies to its own success rate (table below)."])
+
+
+def _met(probe: Probe, met: bool, missed: str) -> str:
+    if probe.minimum is None and probe.maximum is None:
+        return "-"
+    return "yes" if met else missed
 
 
 def _cell(successes: int, episodes: int) -> str:

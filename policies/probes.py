@@ -12,6 +12,11 @@ tells a good fold from a bad one:
 - `mirror`: performs the mirrored sub-task of the same family instead of the instructed one (the
   diagonally opposite corner, the other diagonal pair, the opposite half, the other sleeve or leg). Must
   fail: a policy that ignores the instruction is not folding as told.
+- `ceiling` (action_space): the oracle's action as a policy with that action space can express it, the
+  best such a policy can score: `offset` (a learned policy's default: any pixel, lifted onto the highest
+  cloth under it, as policies.shared.observation.lift_pixel does), `node` (the paper's pick: the nearest
+  of K visible-graph nodes; place at the nearest pixel centre of the 224 px heatmap), `patch` (pick and
+  place at the centre of the nearest 16 px patch: a patch classifier without offsets).
 - `offset` (offset_mm): the oracle's pick, placed `offset_mm` farther along the move or short of it (an
   even draw). Must fail: a fold 3 cm longer or shorter is a different fold. Along the move, because a
   place off to the side of a hinged flap is one the cloth cannot reach without stretching: a T-shirt
@@ -26,6 +31,8 @@ from __future__ import annotations
 import numpy as np
 
 from policies.base import Policy, PolicyOutput, episode_rng
+from policies.shared.graph import visible_graph
+from policies.shared.observation import lift_pixel
 from tasks.families import mirrored_subtask
 from tasks.primitive import PickPlace, TwoHanded
 from tasks.scene import WORKSPACE_HALF_M
@@ -148,3 +155,35 @@ class Offset(_SeededProbe):
             place[:2] = np.clip(place[:2], -WORKSPACE_HALF_M, WORKSPACE_HALF_M)
             return PickPlace(hand.pick, place)
         return PolicyOutput(_each_hand(action, shifted), done=_is_last_move(env))
+
+
+class Ceiling(Policy):
+    name = "ceiling"
+    privileged = True
+    ACTION_SPACES = ("offset", "node", "patch")
+
+    def __init__(self, action_space: str = "offset", nodes: int = 100, patch_px: int = 16):
+        if action_space not in self.ACTION_SPACES:
+            raise ValueError(f"action_space must be one of {', '.join(self.ACTION_SPACES)}, got {action_space!r}")
+        if nodes < 1 or patch_px < 1:
+            raise ValueError(f"nodes and patch_px must be >= 1, got {nodes} and {patch_px}")
+        self.action_space, self.nodes, self.patch_px = action_space, nodes, patch_px
+
+    def _pixel(self, uv: np.ndarray) -> np.ndarray:
+        if self.action_space == "patch":
+            return np.floor(uv / self.patch_px) * self.patch_px + (self.patch_px - 1) / 2
+        return uv if self.action_space == "offset" else np.rint(uv)
+
+    def act(self, observation, env=None) -> PolicyOutput:
+        camera, depth, mask = observation.camera, observation.depth, observation.mask
+        graph = visible_graph(observation.points, self.nodes) if self.action_space == "node" else None
+
+        def expressed(hand: PickPlace) -> PickPlace:
+            if graph is not None:
+                nodes = graph.positions[graph.valid]
+                pick = nodes[int(np.argmin(np.linalg.norm(nodes[:, :2] - hand.pick[:2], axis=1)))].copy()
+            else:
+                pick = lift_pixel(self._pixel(camera.world_to_pixel(hand.pick)), depth, mask, camera)
+            place = lift_pixel(self._pixel(camera.world_to_pixel(hand.place)), depth, mask, camera)
+            return PickPlace(pick, place)
+        return PolicyOutput(_each_hand(env.oracle_action(), expressed), done=_is_last_move(env))

@@ -28,6 +28,7 @@ BUILTIN: dict[str, str] = {
     "skip": "policies.probes:Skip",
     "mirror": "policies.probes:Mirror",
     "offset": "policies.probes:Offset",
+    "ceiling": "policies.probes:Ceiling",
     # Learned policies: the light configuration module; the network loads with the checkpoint.
     "ours": "policies.learned.ours.configuration:OursPolicy",
     "ours-nograph": "policies.learned.ours.configuration:OursNoGraphPolicy",

@@ -97,6 +97,24 @@ def test_sub_pixel_noise_passes(name, references):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("name", ["corner-seen", "tshirt-seen"])
+def test_the_default_action_space_can_express_the_oracle(name, references):
+    record = _episode(name, "ceiling", references, action_space="offset")
+    assert record["failure_reason"] is None and record["success"], record["move_scores"]
+
+
+def test_a_ceiling_probe_quantises_to_its_action_space():
+    from policies.probes import Ceiling
+
+    patch = Ceiling("patch", patch_px=16)
+    assert patch._pixel(np.array([3.0, 17.2])).tolist() == [7.5, 23.5]
+    assert Ceiling("node")._pixel(np.array([3.4, 17.6])).tolist() == [3.0, 18.0]
+    assert Ceiling("offset")._pixel(np.array([3.4, 17.6])).tolist() == [3.4, 17.6]
+    with pytest.raises(ValueError, match="action_space must be one of offset, node, patch"):
+        Ceiling("heatmap")
+
+
+@pytest.mark.slow
 def test_reading_the_reference_scores_what_branching_would(references, monkeypatch):
     import benchmark.run.episode as episode_module
 
@@ -256,8 +274,11 @@ def test_bench_validate_writes_its_table_and_rebuilds_it_without_simulating(tmp_
               "--workers", "1", "--runs-root", str(tmp_path / "runs")]
     main([*common, "--out", str(tmp_path / "first")])
     first = (tmp_path / "first" / "validity.md").read_text(encoding="utf-8")
-    for probe in ("noisy-oracle sigma_mm=1.5", "noisy-oracle sigma_mm=3", "noop", "skip", "mirror", "offset offset_mm=30 direction=along"):
+    for probe in ("noisy-oracle sigma_mm=1.5", "noisy-oracle sigma_mm=3", "noop", "skip", "mirror",
+                  "offset offset_mm=30 direction=along", "ceiling action_space=offset",
+                  "ceiling action_space=node nodes=100", "ceiling action_space=patch"):
         assert f"| {probe} |" in first
+    assert "| ceiling action_space=patch | measured |" in first
     assert "this command " in first and " min." in first
     capsys.readouterr()
     main([*common, "--out", str(tmp_path / "again"), "--tables-only"])

@@ -28,9 +28,10 @@ import torch
 from torch.nn import functional as F
 
 from policies.learned.ours.configuration import OursConfig, preset
-from policies.learned.ours.modeling import (OursModel, choose_points, graph_arrays, image_channels, lift_pixel,
-                                            round_to_half, save_checkpoint)
+from policies.learned.ours.modeling import (OursModel, choose_points, graph_arrays, image_channels, round_to_half,
+                                            save_checkpoint)
 from policies.shared.blocks import point_loss
+from policies.shared.observation import lift_pixel
 from training.demos import dataset_files, dataset_hash, read_demonstrations
 from training.loop import LoopConfig, plot_log, train
 from training.samples import Sample, split_samples, transforms_for, view

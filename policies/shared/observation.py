@@ -42,6 +42,18 @@ def image_input(observation: Any, size: int | None = None) -> ImageInput:
                       _resize(mask.astype(np.float64), size, "max").astype(np.float32))
 
 
+def lift_pixel(uv: np.ndarray, depth: np.ndarray, mask: np.ndarray, camera: Any,
+               window_px: int = 2) -> np.ndarray:
+    """The world point seen at a (continuous) pixel of the camera image: on the highest cloth within
+    `window_px` of it (a gripper coming down meets the top layer), or on the table when there is none."""
+    col, row = int(np.clip(np.rint(uv[0]), 0, camera.width - 1)), int(np.clip(np.rint(uv[1]), 0, camera.height_px - 1))
+    rows = slice(max(row - window_px, 0), row + window_px + 1)
+    cols = slice(max(col - window_px, 0), col + window_px + 1)
+    near = np.where(mask[rows, cols], depth[rows, cols], np.inf)
+    distance = float(near.min()) if np.isfinite(near).any() else float(depth[row, col])
+    return camera.pixel_to_world(np.asarray(uv, dtype=np.float64), distance)
+
+
 def as_tensor(array: np.ndarray, device: str = "cpu"):
     """A float32 torch tensor of `array` (torch is imported here, not by the module)."""
     import torch

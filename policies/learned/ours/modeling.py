@@ -27,7 +27,7 @@ from policies.base import PolicyLoadError, PolicyOutput
 from policies.learned.ours.configuration import CHECKPOINT_FORMAT, OursConfig
 from policies.shared.blocks import Encoder, PointHead, choose_points, fourier_features
 from policies.shared.graph import visible_graph
-from policies.shared.observation import image_input
+from policies.shared.observation import image_input, lift_pixel
 from tasks.camera import CameraInfo
 from tasks.primitive import PickPlace, TwoHanded
 from tasks.scene import MAX_ACTION_HEIGHT_M, WORKSPACE_HALF_M
@@ -133,18 +133,6 @@ class OursModel(nn.Module):
 
     def classifiers(self, pooled: torch.Tensor) -> dict[str, torch.Tensor]:
         return {"success": self.success(pooled).squeeze(-1), "completes": self.completes(pooled).squeeze(-1)}
-
-
-def lift_pixel(uv: np.ndarray, depth: np.ndarray, mask: np.ndarray, camera: CameraInfo,
-               window_px: int = 2) -> np.ndarray:
-    """The world point seen at a (continuous) pixel of the camera image: on the highest cloth within
-    `window_px` of it (a gripper coming down meets the top layer), or on the table when there is none."""
-    col, row = int(np.clip(np.rint(uv[0]), 0, camera.width - 1)), int(np.clip(np.rint(uv[1]), 0, camera.height_px - 1))
-    rows = slice(max(row - window_px, 0), row + window_px + 1)
-    cols = slice(max(col - window_px, 0), col + window_px + 1)
-    near = np.where(mask[rows, cols], depth[rows, cols], np.inf)
-    distance = float(near.min()) if np.isfinite(near).any() else float(depth[row, col])
-    return camera.pixel_to_world(np.asarray(uv, dtype=np.float64), distance)
 
 
 def _in_workspace(point: np.ndarray) -> np.ndarray:
