@@ -241,10 +241,11 @@ def test_training_writes_metrics_resumes_and_evaluates(tmp_path):
     first = train_edge_gnn(data, out, epochs=1, **kwargs)
     assert first["epoch"] == 1 and first["train_graphs"] == 6 and first["val_graphs"] == 2
     second = train_edge_gnn(data, out, epochs=3, **kwargs)          # continues from epoch 1
-    assert second["epoch"] == 3 and not second["interrupted"]
+    assert second["epoch"] == 3
     log = [json.loads(line) for line in (tmp_path / "ckpt" / "edge_gnn.log.jsonl").read_text().splitlines()]
     assert [row["epoch"] for row in log] == [1, 2, 3]
-    assert {"train_loss", "val_precision", "val_recall"} <= set(log[-1])
+    assert "loss" in log[-1] and {"precision", "recall"} <= set(log[-1]["validation"])
+    assert log[-1]["loss"] == second["train_loss"] and log[-1]["validation"]["precision"] == second["val_precision"]
     again = train_edge_gnn(data, out, epochs=3, **kwargs)            # nothing left to do
     assert again["epoch"] == 3 and again["val_precision"] == second["val_precision"]
     model = load_edge_gnn(out, nodes=60)
@@ -255,14 +256,13 @@ def test_training_writes_metrics_resumes_and_evaluates(tmp_path):
     assert evaluated["graphs"] == 2 and evaluated["edges"] == second["val_edges"]
     assert evaluated["precision"] == pytest.approx(second["val_precision"])
     assert evaluated["recall"] == pytest.approx(second["val_recall"])
-    with pytest.raises(ValueError, match="other settings"):
+    with pytest.raises(ValueError, match="another training"):
         train_edge_gnn(data, out, epochs=3, **dict(kwargs, seed=5))
 
 
-def test_ctrl_c_saves_and_a_rerun_finishes_as_if_uninterrupted(tmp_path, monkeypatch):
-    import signal
-
+def test_ctrl_c_keeps_the_last_epoch_and_a_rerun_finishes_as_if_uninterrupted(tmp_path, monkeypatch):
     import training.edge_gnn as module
+    from training.loop import TrainingInterrupted
 
     data = tmp_path / "demos"
     write_demonstrations(data)
@@ -273,17 +273,17 @@ def test_ctrl_c_saves_and_a_rerun_finishes_as_if_uninterrupted(tmp_path, monkeyp
     def interrupting(graphs, indices):
         calls.append(len(indices))
         if len(calls) == 5:    # epoch 2's first batch (3 training batches and 1 validation batch an epoch)
-            signal.raise_signal(signal.SIGINT)
+            raise KeyboardInterrupt
         return real_batches(graphs, indices)
 
     monkeypatch.setattr(module, "_batches", interrupting)
-    stopped = train_edge_gnn(data, tmp_path / "b" / "gnn.pt", **kwargs)
-    assert stopped["interrupted"] and stopped["epoch"] == 1
-    state = torch.load(tmp_path / "b" / "gnn.state.pt", weights_only=True)
-    assert (state["epoch"], state["batch"]) == (1, 1)       # that batch finished, then it saved
+    with pytest.raises(TrainingInterrupted, match="1 of 2 epochs are saved"):
+        train_edge_gnn(data, tmp_path / "b" / "gnn.pt", **kwargs)
+    assert torch.load(tmp_path / "b" / "gnn.state.pt", weights_only=False)["epoch"] == 1
+    assert not (tmp_path / "b" / "gnn.pt").exists()
     monkeypatch.setattr(module, "_batches", real_batches)
     resumed = train_edge_gnn(data, tmp_path / "b" / "gnn.pt", **kwargs)
-    assert resumed["epoch"] == 2 and not resumed["interrupted"]
-    assert resumed["train_loss"] == straight["train_loss"]
+    assert resumed["epoch"] == 2 and resumed["train_loss"] == straight["train_loss"]
     a, b = load_edge_gnn(tmp_path / "a" / "gnn.pt"), load_edge_gnn(tmp_path / "b" / "gnn.pt")
+    assert a.metadata == b.metadata
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))

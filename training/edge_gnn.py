@@ -21,21 +21,19 @@ The graphs are built once and cached next to the output (``<out stem>.graphs-<da
 .npz``), since farthest-point sampling and matching cost ~20 ms a graph.
 
 Training: BCE with logits (a pos_weight n_neg / n_pos when one class has more than twice the other's
-edges), Adam, batch 16, a local seed (the initial weights under torch.random.fork_rng, the epoch order
-from a torch.Generator seeded by seed and epoch; no global random state is touched). Each epoch appends
-train loss and validation precision / recall (at probability 0.5) to ``<out stem>.log.jsonl`` and writes
-both the model checkpoint (`out_path`, EdgeGNN.save, metadata with the validation metrics and the dataset
-hash) and the training state (``<out stem>.state.pt``: weights, optimizer, epoch, batch). Rerunning the
-same call resumes from the state (mid-epoch too); Ctrl-C finishes the current batch, saves, and returns.
+edges) through the shared loop (training.loop) with plain Adam at a constant learning rate, batch 16,
+float32, validated every epoch; the initial weights come from the seed under torch.random.fork_rng (no
+global random state is touched). The loop writes the state ``<out stem>.state.pt`` and the log ``<out
+stem>.log.jsonl`` (train loss and the validation precision / recall at probability 0.5) every epoch;
+rerunning the same call resumes from the last completed epoch, rerunning with more epochs extends the
+training, and Ctrl-C raises training.loop.TrainingInterrupted. At the end `out_path` is written
+(EdgeGNN.save, metadata with the validation metrics and the dataset hash).
 """
 from __future__ import annotations
 
 import json
-import math
 import os
-import signal
 import sys
-import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -49,15 +47,10 @@ from tasks.camera import visible_point_cloud
 from training.demos import Demonstration, dataset_files, dataset_hash, read_demonstrations
 
 CACHE_FORMAT = "langfold-edge-gnn-graphs-1"
-STATE_FORMAT = "langfold-edge-gnn-state-1"
 LABELS = ("surface", "particle")
 VALIDATION_EVERY = 10
 BATCH = 16
 LR = 1e-4
-
-
-class TrainingStateError(ValueError):
-    """A training state or graph cache that does not belong to this run (another dataset or settings)."""
 
 
 def is_validation(instance: int) -> bool:
@@ -276,66 +269,28 @@ def _metrics(model, graphs: GraphSet, indices: np.ndarray, pos_weight: float = 1
             "loss": loss_sum / max(edges, 1), "edges": edges, "graphs": int(len(indices))}
 
 
-def _paths(out_path: Path) -> dict[str, Path]:
-    stem = out_path.name[:-len(out_path.suffix)] if out_path.suffix else out_path.name
-    return {"state": out_path.with_name(f"{stem}.state.pt"), "log": out_path.with_name(f"{stem}.log.jsonl"),
-            "stem": Path(stem)}
-
-
-def _save_state(path: Path, state: dict[str, Any]) -> None:
-    import torch
-
-    temporary = path.with_name(path.name + ".tmp")
-    torch.save(state, temporary)
-    os.replace(temporary, path)
-
-
-class _StopOnInterrupt:
-    """The first Ctrl-C sets a flag that the loop checks between batches; a second one interrupts at once."""
-
-    def __init__(self):
-        self.stop = False
-        self._previous = None
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
-        return self
-
-    def _handle(self, signum, frame):
-        if self.stop:
-            raise KeyboardInterrupt
-        self.stop = True
-        print("\ninterrupt: saving after this batch (Ctrl-C again to abort at once)", file=sys.stderr)
-
-    def __exit__(self, *exc):
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
-        return False
-
-
 def train_edge_gnn(data_dir: str | os.PathLike, out_path: str | os.PathLike, epochs: int, nodes: int = 100,
                    threads: int = 2, seed: int = 0, quiet: bool = False, lr: float = LR, batch_size: int = BATCH,
                    labels: str = "surface", layers: int = 10, hidden: int = 128) -> dict[str, Any]:
     """Trains (or resumes training of) the edge GNN on the demonstrations of `data_dir` for `epochs` epochs in
-    all; writes `out_path` every epoch. Returns the final metrics: epoch, train_loss, the validation
-    precision, recall, negative_recall, accuracy, loss, edges and graphs, pos_weight, dataset_hash,
-    seconds (of this call) and interrupted."""
+    all and writes `out_path`. Returns the final metrics: epoch, train_loss, the validation precision,
+    recall, negative_recall, accuracy, loss, edges and graphs, pos_weight, dataset_hash and seconds (of this
+    call). Ctrl-C raises training.loop.TrainingInterrupted; rerunning resumes."""
     import torch
 
     from policies.shared.edge_gnn import EdgeGNN
+    from training.loop import LoopConfig, train
 
     if labels not in LABELS:
         raise ValueError(f"unknown labels {labels!r}; accepted: {', '.join(LABELS)}")
     if epochs < 1 or batch_size < 1:
         raise ValueError(f"epochs and batch_size must be >= 1, got {epochs} and {batch_size}")
     out_path = Path(out_path)
-    paths = _paths(out_path)
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(int(threads))
     started = time.perf_counter()
     try:
-        graphs, digest = graph_set(data_dir, out_path.parent, str(paths["stem"]), nodes, labels, quiet)
+        graphs, digest = graph_set(data_dir, out_path.parent, out_path.stem, nodes, labels, quiet)
         validation = graphs.validation
         train_idx, val_idx = np.flatnonzero(~validation), np.flatnonzero(validation)
         if len(train_idx) == 0 or len(val_idx) == 0:
@@ -343,94 +298,40 @@ def train_edge_gnn(data_dir: str | os.PathLike, out_path: str | os.PathLike, epo
                              f"split holds out instances with instance % {VALIDATION_EVERY} == 0, so each needs some")
         train_labels = graphs.edge_labels(train_idx)
         positives = int(train_labels.sum())
-        negatives = int(len(train_labels) - positives)
-        ratio = negatives / max(positives, 1)
+        positive_fraction = positives / max(len(train_labels), 1)
+        ratio = (len(train_labels) - positives) / max(positives, 1)
         pos_weight = ratio if (ratio > 2.0 or ratio < 0.5) else 1.0
-        settings = {"dataset_hash": digest, "nodes": int(nodes), "seed": int(seed), "lr": float(lr),
-                    "batch_size": int(batch_size), "labels": labels, "layers": int(layers), "hidden": int(hidden)}
-
+        if not quiet:
+            print(f"edge GNN: {len(train_idx)} training graphs, {len(val_idx)} validation graphs, "
+                  f"{len(train_labels)} training edges, {positive_fraction:.1%} positive, "
+                  f"pos_weight {pos_weight:.3f}", file=sys.stderr)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             model = EdgeGNN(hidden=hidden, layers=layers, nodes=nodes)
-        optimizer = torch.optim.Adam(model.parameters(), lr=lr)
-        epoch, skip, loss_sum, loss_batches, last = 0, 0, 0.0, 0, None
-        if paths["state"].exists():
-            try:
-                state = torch.load(paths["state"], map_location="cpu", weights_only=True)
-            except Exception as error:
-                raise TrainingStateError(f"{paths['state']}: unreadable training state ({type(error).__name__}); "
-                                         f"delete it to start afresh") from None
-            if state.get("format") != STATE_FORMAT or state.get("settings") != settings:
-                raise TrainingStateError(
-                    f"{paths['state']}: a training state of other settings ({state.get('settings')}, this run "
-                    f"{settings}); use another out_path or delete it to start afresh")
-            model.load_state_dict(state["model"])
-            optimizer.load_state_dict(state["optimizer"])
-            epoch, skip = int(state["epoch"]), int(state["batch"])
-            loss_sum, loss_batches = float(state["loss_sum"]), int(state["loss_batches"])
-            last = json.loads(state["last"]) if state.get("last") else None
-        elif paths["log"].exists():
-            paths["log"].unlink()           # a fresh start: the log of an abandoned run would mislead
-        if not quiet:
-            print(f"edge GNN: {len(train_idx)} training graphs, {len(val_idx)} validation graphs, "
-                  f"{len(train_labels)} training edges, {positives / max(len(train_labels), 1):.1%} positive, "
-                  f"pos_weight {pos_weight:.3f}" + (f"; resuming at epoch {epoch + 1} batch {skip}" if epoch or skip
-                                                      else ""), file=sys.stderr)
-
-        def save_state(epoch_: int, batch_: int) -> None:
-            _save_state(paths["state"], {"format": STATE_FORMAT, "settings": settings, "model": model.state_dict(),
-                                         "optimizer": optimizer.state_dict(), "epoch": epoch_, "batch": batch_,
-                                         "loss_sum": loss_sum, "loss_batches": loss_batches,
-                                         "last": json.dumps(last) if last else ""})
-
         weight = torch.tensor(pos_weight)
-        interrupted = False
-        with _StopOnInterrupt() as interrupt:
-            while epoch < epochs:
-                epoch_started = time.perf_counter()
-                generator = torch.Generator().manual_seed(int(seed) * 1_000_003 + epoch)
-                order = train_idx[torch.randperm(len(train_idx), generator=generator).numpy()]
-                model.train()
-                for b in range(skip, math.ceil(len(order) / batch_size)):
-                    if interrupt.stop:
-                        break
-                    batch, target = _batches(graphs, order[b * batch_size:(b + 1) * batch_size])
-                    loss = torch.nn.functional.binary_cross_entropy_with_logits(model(batch), target, pos_weight=weight)
-                    optimizer.zero_grad(set_to_none=True)
-                    loss.backward()
-                    optimizer.step()
-                    loss_sum, loss_batches = loss_sum + float(loss.detach()), loss_batches + 1
-                    skip = b + 1
-                if interrupt.stop:
-                    save_state(epoch, skip)
-                    interrupted = True
-                    break
-                metrics = _metrics(model, graphs, val_idx, pos_weight)
-                last = {"epoch": epoch + 1, "train_loss": loss_sum / max(loss_batches, 1),
-                        **{f"val_{k}": v for k, v in metrics.items()},
-                        "seconds": round(time.perf_counter() - epoch_started, 2)}
-                epoch, skip, loss_sum, loss_batches = epoch + 1, 0, 0.0, 0
-                model.save(out_path, metadata={
-                    "dataset_hash": digest, "epochs": epoch, "labels": labels, "seed": int(seed), "lr": float(lr),
-                    "batch_size": int(batch_size), "pos_weight": float(pos_weight),
-                    "train_graphs": int(len(train_idx)), "val_graphs": int(len(val_idx)),
-                    "train_positive_fraction": positives / max(len(train_labels), 1),
-                    "val_precision": last["val_precision"], "val_recall": last["val_recall"],
-                    "val_negative_recall": last["val_negative_recall"], "train_loss": last["train_loss"],
-                    "validation": f"instance % {VALIDATION_EVERY} == 0"})
-                save_state(epoch, 0)
-                with open(paths["log"], "a") as handle:
-                    handle.write(json.dumps(last) + "\n")
-                if not quiet:
-                    print(f"epoch {epoch}/{epochs}: train loss {last['train_loss']:.4f}, val precision "
-                          f"{last['val_precision']:.3f} recall {last['val_recall']:.3f} negative recall "
-                          f"{last['val_negative_recall']:.3f} ({last['seconds']:.0f} s)", file=sys.stderr)
-        result = dict(last or {})
-        result.update({"epoch": epoch, "pos_weight": pos_weight, "dataset_hash": digest, "interrupted": interrupted,
-                       "train_graphs": int(len(train_idx)), "train_edges": int(len(train_labels)),
-                       "train_positive_fraction": positives / max(len(train_labels), 1),
-                       "checkpoint": str(out_path), "seconds": round(time.perf_counter() - started, 2)})
-        return result
+
+        def loss_fn(batch: torch.Tensor):
+            inputs, target = _batches(graphs, train_idx[batch.numpy()])
+            return torch.nn.functional.binary_cross_entropy_with_logits(model(inputs), target, pos_weight=weight), {}
+
+        loop = LoopConfig(epochs=epochs, batch_size=batch_size, lr=lr, weight_decay=0.0, warmup_steps=0, decay=False,
+                          grad_clip=None, seed=seed, bf16=False, validate_every=1)        # plain Adam, float32
+        identity = {"dataset_hash": digest, "nodes": int(nodes), "labels": labels, "layers": int(layers),
+                    "hidden": int(hidden)}
+        log = train(model, len(train_idx), loss_fn, lambda: _metrics(model, graphs, val_idx, pos_weight), loop,
+                    out_path.with_suffix(".state.pt"), out_path.with_suffix(".log.jsonl"), identity, quiet)
+        last, metrics = log[-1], log[-1]["validation"]
+        model.save(out_path, metadata={
+            "dataset_hash": digest, "epochs": last["epoch"], "labels": labels, "seed": int(seed), "lr": float(lr),
+            "batch_size": int(batch_size), "pos_weight": float(pos_weight), "train_graphs": int(len(train_idx)),
+            "val_graphs": int(len(val_idx)), "train_positive_fraction": positive_fraction,
+            "val_precision": metrics["precision"], "val_recall": metrics["recall"],
+            "val_negative_recall": metrics["negative_recall"], "train_loss": last["loss"],
+            "validation": f"instance % {VALIDATION_EVERY} == 0"})
+        return {"epoch": last["epoch"], "train_loss": last["loss"], **{f"val_{k}": v for k, v in metrics.items()},
+                "pos_weight": pos_weight, "dataset_hash": digest, "train_graphs": int(len(train_idx)),
+                "train_edges": int(len(train_labels)), "train_positive_fraction": positive_fraction,
+                "checkpoint": str(out_path), "seconds": round(time.perf_counter() - started, 2)}
     finally:
         torch.set_num_threads(previous_threads)
 
@@ -450,7 +351,7 @@ def evaluate_edge_gnn(checkpoint: str | os.PathLike, data_dir: str | os.PathLike
     if threads:
         torch.set_num_threads(int(threads))
     try:
-        graphs, digest = graph_set(data_dir, checkpoint.parent, str(_paths(checkpoint)["stem"]),
+        graphs, digest = graph_set(data_dir, checkpoint.parent, checkpoint.stem,
                                    model.config["nodes"], labels, quiet=True)
         metrics = _metrics(model, graphs, np.flatnonzero(graphs.validation))
     finally:

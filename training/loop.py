@@ -2,10 +2,12 @@
 a progress bar and a clean stop on Ctrl-C.
 
 A policy's trainer supplies the model, a loss over a batch of item indices, and a validation function;
-the loop owns the optimiser (AdamW, linear warm-up then cosine decay), the epoch order (a permutation
-drawn from ``torch.Generator(seed + epoch)``, so a resumed run sees the very batches an uninterrupted one
-would), and the file ``<out>.state`` it resumes from (weights, optimiser, epoch, log), written after every
-epoch. Ctrl-C finishes nothing half-way: the last completed epoch stays on disk and rerunning continues.
+the loop owns the optimiser (AdamW, linear warm-up then cosine decay or a constant rate), the epoch
+order (a permutation drawn from ``torch.Generator(seed + epoch)``, so a resumed run sees the very batches
+an uninterrupted one would), and the file ``<out>.state`` it resumes from (weights, optimiser, epoch, log),
+written after every epoch. Ctrl-C finishes nothing half-way: the last completed epoch stays on disk and
+rerunning continues. With a constant learning rate the epoch count is no part of the schedule, so
+rerunning with more epochs extends a training.
 """
 from __future__ import annotations
 
@@ -25,9 +27,10 @@ class LoopConfig:
     epochs: int = 100
     batch_size: int = 32
     lr: float = 3e-4
-    weight_decay: float = 0.05
+    weight_decay: float = 0.05           # 0: plain Adam
     warmup_steps: int = 200
-    grad_clip: float = 1.0
+    decay: bool = True                   # cosine decay after the warm-up; False: a constant learning rate
+    grad_clip: float | None = 1.0        # None: no clipping
     seed: int = 0
     bf16: bool = True          # bf16 autocast on CPU: 2-3x faster here (docs/reference.md §3b)
     validate_every: int = 5    # epochs
@@ -37,11 +40,20 @@ class TrainingInterrupted(RuntimeError):
     """Ctrl-C during training: the state of the last completed epoch is kept, rerunning resumes."""
 
 
-def _schedule(step: int, total: int, warmup: int) -> float:
+def _schedule(step: int, total: int, warmup: int, decay: bool) -> float:
     if step < warmup:
         return (step + 1) / warmup
+    if not decay:
+        return 1.0
     progress = min(1.0, (step - warmup) / max(1, total - warmup))
     return 0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def _comparable(identity: dict[str, Any]) -> dict[str, Any]:
+    """What a state must match to be resumed: a loop field newer than the state took its default then,
+    and without decay the epoch count is not part of the schedule."""
+    loop = {**asdict(LoopConfig()), **identity.get("loop", {})}
+    return {**identity, "loop": {k: v for k, v in loop.items() if k != "epochs" or loop["decay"]}}
 
 
 def train(model: torch.nn.Module, items: int, loss_fn: Callable[[torch.Tensor], tuple[torch.Tensor, dict]],
@@ -56,21 +68,28 @@ def train(model: torch.nn.Module, items: int, loss_fn: Callable[[torch.Tensor], 
     optimiser = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay)
     steps_per_epoch = math.ceil(items / config.batch_size)
     total = steps_per_epoch * config.epochs
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda s: _schedule(s, total, config.warmup_steps))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimiser, lambda s: _schedule(s, total, config.warmup_steps, config.decay))
     identity = {**identity, "loop": asdict(config)}
     log: list[dict] = []
     start_epoch = 0
     if state_path.exists():
-        state = torch.load(state_path, map_location="cpu", weights_only=False)
-        if state["identity"] != identity:
-            differing = sorted(k for k in set(identity) | set(state["identity"])
-                               if identity.get(k) != state["identity"].get(k))
+        try:
+            state = torch.load(state_path, map_location="cpu", weights_only=False)
+        except Exception as error:
+            raise ValueError(f"{state_path}: unreadable training state ({type(error).__name__}): "
+                             "remove it to start afresh") from None
+        ours, theirs = _comparable(identity), _comparable(state.get("identity") or {})
+        if ours != theirs:
+            differing = sorted(k for k in set(ours) | set(theirs) if ours.get(k) != theirs.get(k))
             raise ValueError(f"{state_path} belongs to another training ({', '.join(differing)} differ): "
                              "remove it or choose another --out")
         model.load_state_dict(state["model"])
         optimiser.load_state_dict(state["optimiser"])
         scheduler.load_state_dict(state["scheduler"])
         start_epoch, log = state["epoch"], state["log"]
+    elif log_path.exists():
+        log_path.unlink()           # a fresh start: the log of an abandoned run would mislead
     bar = tqdm(total=config.epochs, initial=start_epoch, desc="epochs", unit="epoch", disable=quiet)
     try:
         for epoch in range(start_epoch, config.epochs):
@@ -84,7 +103,8 @@ def train(model: torch.nn.Module, items: int, loss_fn: Callable[[torch.Tensor], 
                     loss, parts = loss_fn(batch)
                 optimiser.zero_grad(set_to_none=True)
                 loss.backward()
-                torch.nn.utils.clip_grad_norm_(parameters, config.grad_clip)
+                if config.grad_clip is not None:
+                    torch.nn.utils.clip_grad_norm_(parameters, config.grad_clip)
                 optimiser.step()
                 scheduler.step()
                 for key, value in {"loss": loss.item(), **parts}.items():
