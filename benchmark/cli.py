@@ -82,6 +82,8 @@ def _parser() -> argparse.ArgumentParser:
     capacity.add_argument("--policy", required=True)
     capacity.add_argument("--checkpoint")
     capacity.add_argument("--threads", type=int, default=None, help="torch threads for the latency (default: torch's)")
+    capacity.add_argument("--config", default=None,
+                          help="measure a freshly initialised network of this preset instead (ours: cpu, paper)")
 
     report = commands.add_parser("report", help="paper-style tables and figures from run folders")
     report.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
@@ -224,13 +226,21 @@ def _run(args: argparse.Namespace, command: str) -> int:
 
 def _capacity(args: argparse.Namespace) -> int:
     from benchmark.run.capacity import measure_policy_capacity
-    from benchmark.run.options import RunError, checked_checkpoint, load_checked_policy
+    from benchmark.run.options import checked_checkpoint, load_checked_policy
 
     if args.threads is not None and args.threads < 1:
         raise UsageError(f"--threads must be >= 1, got {args.threads}")
     try:
-        policy = load_checked_policy(args.policy, checked_checkpoint(args.policy, args.checkpoint))
-    except RunError as error:
+        if args.config is not None:
+            from policies.registry import resolve
+
+            cls = resolve(args.policy)
+            if not hasattr(cls, "untrained"):
+                raise UsageError(f"policy {args.policy!r} has no network presets: --config is not accepted")
+            policy = cls.untrained(args.config)
+        else:
+            policy = load_checked_policy(args.policy, checked_checkpoint(args.policy, args.checkpoint))
+    except ValueError as error:   # RunError, PolicyLoadError, an unknown preset
         raise UsageError(str(error)) from None
     if policy.torch_module() is None:
         print(f"policy {args.policy!r} has no learned parameters (no torch module): nothing to measure")

@@ -239,3 +239,14 @@ def test_bench_run_evaluates_a_trained_checkpoint(checkpoint: Path, tmp_path: Pa
     assert summary["policy"] == "ours-nograph" and summary["rows"][0]["episodes"] == 1
     assert summary["text_encoder"] == "all-minilm-l6-v2" and summary["demos"] == 3   # collected per family
     assert summary["capacity"]["params_total"] > 0
+
+
+def test_capacity_of_a_preset_needs_no_checkpoint(capsys) -> None:
+    assert main(["capacity", "--policy", "ours-nograph", "--config", "cpu", "--threads", "1"]) == 0
+    printed = capsys.readouterr().out
+    measured = json.loads(printed[printed.index("{"):])
+    assert measured["params_total"] > 1_000_000 and measured["flops"] == 2 * measured["macs"] > 0
+    assert main(["capacity", "--policy", "oracle", "--config", "cpu"]) == 2
+    assert "has no network presets" in capsys.readouterr().err
+    assert main(["capacity", "--policy", "ours", "--config", "huge"]) == 2
+    assert "accepted: cpu, paper" in capsys.readouterr().err

@@ -101,6 +101,16 @@ class OursPolicy(Policy):
                                        clip_weights=policy.clip_weights or None)
         return policy
 
+    @classmethod
+    def untrained(cls, config_name: str, **options: Any) -> "OursPolicy":
+        """A freshly initialised network of a preset (`cpu`, `paper`): for measuring its size, FLOPs and
+        latency (Table III) without training it; its actions mean nothing."""
+        from policies.learned.ours.modeling import untrained_runtime
+
+        policy = cls(**options)
+        policy._runtime = untrained_runtime(preset(config_name, cls.use_graph), policy.threads)
+        return policy
+
     def act(self, observation, env=None) -> PolicyOutput:
         if self._runtime is None:
             raise PolicyLoadError(f"policy {self.name!r} has no network: build it with from_checkpoint(path)")

@@ -283,6 +283,17 @@ def load_runtime(path: str | Path, expect_graph: bool, threads: int = 1, clip_we
     return Runtime(model, text_encoder, metadata, threads)
 
 
+def untrained_runtime(config: OursConfig, threads: int = 1, seed: int = 0) -> Runtime:
+    """A runtime around a freshly initialised network (and edge GNN) of `config`, seeded."""
+    from policies.shared.edge_gnn import EdgeGNN
+    from policies.shared.text import load_text_encoder
+
+    torch.manual_seed(seed)
+    gnn = EdgeGNN(nodes=config.nodes) if config.use_graph else None
+    return Runtime(OursModel(config, gnn), load_text_encoder(config.text_encoder),
+                   {"demos_per_family": None, "text_encoder_name": None, "untrained": True}, threads)
+
+
 def _warn_on_other_simulator(trained_on: str | None, path: str | Path) -> None:
     import mujoco
 
