@@ -119,6 +119,8 @@ def _parser() -> argparse.ArgumentParser:
     trainer.add_argument("--data", default="data/demos", help="the folder `bench collect` wrote (default data/demos)")
     trainer.add_argument("--out", required=True, help="checkpoint file to write, e.g. data/checkpoints/ours.pt")
     trainer.add_argument("--config", default="cpu", help="network size: cpu (default) or paper")
+    trainer.add_argument("--text-encoder", default="minilm", help="minilm (default, offline) or clip (needs --text-weights)")
+    trainer.add_argument("--text-weights", default=None, help="a local CLIP RN50 weights file for --text-encoder clip")
     trainer.add_argument("--gnn", default=None, help="the edge GNN checkpoint `ours` uses (bench train --policy edge-gnn)")
     trainer.add_argument("--epochs", type=int, default=None, help="default: 60 for ours, 40 for edge-gnn")
     trainer.add_argument("--variants", type=int, default=8, help="augmented views per training sample (default 8)")
@@ -362,6 +364,7 @@ def _train(args: argparse.Namespace, command: str) -> int:
 
             result = train_ours(args.data, args.out, use_graph=args.policy == "ours", config_name=args.config,
                                 gnn_path=args.gnn, epochs=args.epochs or 60, variants=args.variants,
+                                text_encoder=args.text_encoder, text_weights=args.text_weights,
                                 batch_size=args.batch_size, lr=args.lr, seed=args.seed, threads=args.threads,
                                 demos=args.demos, holdout_every=args.holdout_every, quiet=args.quiet,
                                 command=command)

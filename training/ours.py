@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import platform
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -214,7 +214,8 @@ def train_classifiers(model: OursModel, before: Tensors, after: Tensors, train_c
 
 
 def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "cpu", gnn_path: str | None = None,
-               epochs: int = 60, variants: int = 8, batch_size: int = 32, lr: float = 3e-4, seed: int = 0,
+               epochs: int = 60, variants: int = 8, text_encoder: str = "minilm", text_weights: str | None = None,
+               batch_size: int = 32, lr: float = 3e-4, seed: int = 0,
                threads: int = 2, demos: int | None = None, holdout_every: int = 10, quiet: bool = False,
                command: str = "") -> dict[str, Any]:
     """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png)."""
@@ -224,7 +225,9 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     torch.set_num_threads(threads)
     torch.manual_seed(seed)   # parameter initialisation; the loop seeds its own generators
     started = time.perf_counter()
-    config = preset(config_name, use_graph)
+    encoder = load_text_encoder(text_encoder, text_weights)
+    config = replace(preset(config_name, use_graph), text_encoder=text_encoder, text_width=encoder.width,
+                     text_tokens=encoder.max_tokens)
     files = dataset_files(data)
     demonstrations = [d for path in files for d in read_demonstrations(path, demos)]
     per_family = {f: sum(d.family == f for d in demonstrations) for f in dict.fromkeys(d.family for d in demonstrations)}
@@ -238,7 +241,6 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
         if gnn.config["nodes"] != config.nodes:
             raise ValueError(f"the edge GNN {gnn_path} was trained for K = {gnn.config['nodes']} nodes, the {config_name} "
                              f"configuration has K = {config.nodes}")
-    encoder = load_text_encoder(config.text_encoder)
     train_tensors = build_tensors(train_samples, config, variants, seed, encoder, gnn)
     validation_tensors = build_tensors(validation_samples, config, 1, seed, encoder, gnn)
     prepared_s = time.perf_counter() - started
