@@ -250,3 +250,16 @@ def test_capacity_of_a_preset_needs_no_checkpoint(capsys) -> None:
     assert "has no network presets" in capsys.readouterr().err
     assert main(["capacity", "--policy", "ours", "--config", "huge"]) == 2
     assert "accepted: cpu, paper" in capsys.readouterr().err
+
+
+def test_bench_train_and_collect_refuse_bad_input_with_what_is_accepted(demos: Path, tmp_path: Path, capsys) -> None:
+    assert main(["train", "--policy", "cliport", "--out", str(tmp_path / "x.pt")]) == 2
+    assert "accepted: edge-gnn, ours, ours-nograph" in capsys.readouterr().err
+    assert main(["train", "--policy", "ours", "--data", str(demos), "--out", str(tmp_path / "x.pt"),
+                 "--holdout-every", "3", "--quiet"]) == 2
+    assert "needs the trained edge GNN: pass --gnn FILE" in capsys.readouterr().err
+    assert main(["train", "--policy", "ours-nograph", "--data", str(tmp_path / "nothing"), "--out",
+                 str(tmp_path / "x.pt")]) == 2
+    assert "no demonstration files" in capsys.readouterr().err
+    assert main(["collect", "--demos", "0", "--out", str(tmp_path)]) == 2
+    assert "--demos must be >= 1" in capsys.readouterr().err
