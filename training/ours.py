@@ -31,7 +31,7 @@ from policies.learned.ours.configuration import OursConfig, preset
 from policies.learned.ours.modeling import (OursModel, choose_points, graph_arrays, image_channels, round_to_half,
                                             save_checkpoint)
 from policies.shared.blocks import point_loss
-from policies.shared.observation import lift_pixel
+from policies.shared.observation import image_input, lift_pixel
 from training.demos import dataset_files, dataset_hash, read_demonstrations
 from training.loop import LoopConfig, plot_log, train
 from training.samples import Sample, split_samples, transforms_for, view
@@ -75,8 +75,6 @@ def build_tensors(samples: list[Sample], config: OursConfig, variants: int, seed
     rows: dict[str, list] = {k: [] for k in ("image", "text_index", "pick_px", "place_px", "hands", "completes",
                                              "success", "node_uv", "node_valid", "graphs")}
     scale = config.image_size / samples[0].camera.width
-    from policies.shared.observation import image_input
-
     for sample in samples:
         for transform in transforms:
             seen = view(sample, transform, after=after)
