@@ -13,25 +13,9 @@ import functools
 import numpy as np
 
 
-def _load_triton_first() -> None:
-    """Imports triton, where it is installed, before Mesa's renderer loads its own LLVM.
-
-    Both link LLVM, and in one process the first copy loaded wins its symbols: with torch's CUDA build
-    (which brings triton 3.8), `torch.utils.flop_counter` imported triton after a software GL context
-    existed, and the process died with a segmentation fault (`bench capacity`, and the capacity step of
-    `bench run`, under EGL and OSMesa alike). Loaded the other way round, both work. The CPU build of
-    torch has no triton, and then nothing is imported.
-    """
-    import importlib.util
-
-    if importlib.util.find_spec("triton") is not None:
-        import triton  # noqa: F401
-
-
 @functools.lru_cache(maxsize=None)
 def _gl_context(width: int, height: int):
     """The process's offscreen GL context for this image size (made on first use, kept until exit)."""
-    _load_triton_first()
     from mujoco.rendering.classic.gl_context import GLContext
     return GLContext(width, height)
 
