@@ -132,22 +132,24 @@ def train(model: torch.nn.Module, items: int, loss_fn: Callable[[torch.Tensor], 
 
 
 def plot_log(log: list[dict], path: Path, title: str) -> None:
-    """Training loss per epoch and the validation metrics, in one PNG."""
+    """Training losses per epoch, and the validation metrics: rates (0-1) and errors (mm), in one PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    figure, (left, right) = plt.subplots(1, 2, figsize=(10, 3.5))
+    figure, (losses, rates, errors) = plt.subplots(1, 3, figsize=(13, 3.5))
     epochs = [e["epoch"] for e in log]
     for key in sorted(k for k in log[0] if k not in ("epoch", "seconds", "lr", "validation")):
-        left.plot(epochs, [e[key] for e in log], label=key)
-    left.set_xlabel("epoch"), left.set_ylabel("training loss"), left.set_yscale("log"), left.legend(fontsize=7)
+        losses.plot(epochs, [e[key] for e in log], label=key)
+    losses.set_xlabel("epoch"), losses.set_ylabel("training loss"), losses.set_yscale("log"), losses.legend(fontsize=7)
     validated = [e for e in log if "validation" in e]
-    for key in sorted(validated[0]["validation"]) if validated else ():
-        if isinstance(validated[0]["validation"][key], (int, float)):
-            right.plot([e["epoch"] for e in validated], [e["validation"][key] for e in validated], label=key, marker=".")
-    right.set_xlabel("epoch"), right.set_title("validation"), right.legend(fontsize=7)
+    numbers = sorted(k for k, v in validated[0]["validation"].items() if isinstance(v, float)) if validated else []
+    for key in numbers:
+        axis = errors if "_mm" in key or "loss" in key else rates
+        axis.plot([e["epoch"] for e in validated], [e["validation"][key] for e in validated], label=key, marker=".")
+    rates.set_xlabel("epoch"), rates.set_title("validation: rates"), rates.set_ylim(0, 1.02), rates.legend(fontsize=7)
+    errors.set_xlabel("epoch"), errors.set_title("validation: errors (mm) and losses"), errors.legend(fontsize=7)
     figure.suptitle(title)
     figure.tight_layout()
     figure.savefig(path, dpi=100)
