@@ -242,6 +242,10 @@ def measure_capacity(
     import torch
 
     total, trainable, frozen = count_parameters(module)
+    # One call first, so that what a policy caches across actions (a text encoder's embedding of the
+    # instruction) is not counted as the cost of every action.
+    with torch.inference_mode():
+        forward()
     flop_count = count_flops(forward)
 
     compiled = False
