@@ -282,7 +282,7 @@ def test_dead_worker_is_replaced_retried_once_and_recorded(random_run: Path, tmp
 # Bad input: exit code 2, the accepted values in the message, no traceback
 # ---------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize(("args", "expected"), [
-    (["--policy", "no-such-policy"], "accepted: mirror, noisy-oracle, noop, offset, oracle, random, skip"),
+    (["--policy", "no-such-policy"], "accepted: ceiling, mirror, noisy-oracle, noop, offset, oracle, ours, ours-nograph, random, skip"),
     (["--policy", "oracle", "--families", "corner,napkin"], "'napkin'; accepted: corner, triangle, half, tshirt"),
     (["--policy", "oracle", "--splits", "seen,unseen"], "'unseen'; accepted: seen, unseen-instructions, unseen-tasks"),
     (["--policy", "oracle", "--mode", "hand"], "accepted: arm, picker"),
