@@ -97,7 +97,8 @@ def draw_transform(rng: np.random.Generator, size: int, max_angle_deg: float, ma
 
 @dataclass(frozen=True)
 class View:
-    """One (possibly augmented) observation and its targets."""
+    """One (possibly augmented) observation and its targets; it reads as an observation
+    (policies.shared.observation.image_input takes it)."""
     depth: np.ndarray
     mask: np.ndarray
     camera: CameraInfo
@@ -107,10 +108,6 @@ class View:
     @property
     def points(self) -> np.ndarray:
         return visible_point_cloud(self.camera, self.depth, self.mask)
-
-    @property
-    def heights(self) -> np.ndarray:
-        return np.where(self.mask, np.clip(self.camera.position[2] - self.depth, 0.0, None), 0.0).astype(np.float32)
 
 
 def view(sample: Sample, transform: PlaneTransform | None = None, after: bool = False) -> View:
