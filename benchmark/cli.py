@@ -131,6 +131,9 @@ def _parser() -> argparse.ArgumentParser:
     trainer.add_argument("--demos", type=int, default=None, help="use only the first N demonstrations per family")
     trainer.add_argument("--holdout-every", type=int, default=10,
                          help="hold out every Nth instance of each family for validation (default 10)")
+    trainer.add_argument("--no-paraphrase", dest="paraphrase", action="store_false",
+                         help="train on each demonstration's own instruction only (default: augmented views also "
+                              "read other seen phrasings of the same sub-task)")
     trainer.add_argument("--quiet", action="store_true", help="no progress bar")
 
     predict = commands.add_parser("predict", help="one action of a policy for a depth image from a top-down camera, "
@@ -366,7 +369,8 @@ def _train(args: argparse.Namespace, command: str) -> int:
                                 gnn_path=args.gnn, epochs=args.epochs or 60, variants=args.variants,
                                 text_encoder=args.text_encoder, text_weights=args.text_weights,
                                 batch_size=args.batch_size, lr=args.lr, seed=args.seed, threads=args.threads,
-                                demos=args.demos, holdout_every=args.holdout_every, quiet=args.quiet,
+                                demos=args.demos, holdout_every=args.holdout_every, paraphrase=args.paraphrase,
+                                quiet=args.quiet,
                                 command=command)
     except (DemoFileError, FileNotFoundError, ValueError) as error:
         raise UsageError(str(error)) from None

@@ -86,6 +86,21 @@ def test_augmentation_moves_image_and_targets_together(demos: Path) -> None:
     assert abs(int(moved.mask.sum()) - int(sample.mask.sum())) < 0.03 * sample.mask.sum()
 
 
+def test_paraphrases_are_seen_phrasings_of_the_same_subtask_and_seeded(demos: Path) -> None:
+    from tasks.instructions import instructions_for
+    from training.ours import paraphrases
+
+    train, _ = split_samples(read_demonstrations(demo_path(demos, "corner")), every=3)
+    texts = paraphrases(train, 8, seed=0)
+    assert texts == paraphrases(train, 8, seed=0) and texts != paraphrases(train, 8, seed=1)
+    for sample, variants in zip(train, texts):
+        assert variants[0] == sample.instruction
+        seen = {i.text for i in instructions_for("corner", sample.subtask, "seen")}
+        unseen = {i.text for i in instructions_for("corner", sample.subtask, "unseen-instructions")}
+        assert set(variants) <= seen and not set(variants) & unseen
+    assert len({t for variants in texts for t in variants[1:]}) > len(train)   # new phrasings, not copies
+
+
 def test_the_chosen_point_is_the_best_candidate_plus_its_offset() -> None:
     logits = torch.tensor([[[0.0, 3.0, 1.0]]])
     offsets = torch.tensor([[[[9.0, 9.0], [1.5, -2.0], [7.0, 7.0]]]])

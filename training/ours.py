@@ -58,29 +58,47 @@ class Tensors:
         return batch
 
 
-def _text_table(samples: list[Sample], encoder) -> tuple[dict[str, int], torch.Tensor, torch.Tensor]:
-    texts = sorted({s.instruction for s in samples})
+def _text_table(texts: list[str], encoder) -> tuple[dict[str, int], torch.Tensor, torch.Tensor]:
+    texts = sorted(set(texts))
     tokens, mask = encoder.encode_batch(texts)
     return {t: i for i, t in enumerate(texts)}, torch.from_numpy(tokens), torch.from_numpy(mask)
 
 
+def paraphrases(samples: list[Sample], variants: int, seed: int) -> list[list[str]]:
+    """The instruction of every (sample, variant): the demonstration's own for the first variant, for the
+    others a seen phrasing of the same sub-task drawn from a seeded generator. Each demonstrated step
+    thus teaches several ways of saying it, all from the seen split's templates (the unseen-instruction
+    split's templates are never drawn)."""
+    from tasks.instructions import instructions_for
+
+    rng = np.random.Generator(np.random.PCG64([seed, 7]))
+    out = []
+    for sample in samples:
+        pool = [i.text for i in instructions_for(sample.family, sample.subtask, "seen")] or [sample.instruction]
+        out.append([sample.instruction] + [pool[int(rng.integers(len(pool)))] for _ in range(variants - 1)])
+    return out
+
+
 def build_tensors(samples: list[Sample], config: OursConfig, variants: int, seed: int, encoder, gnn,
-                  after: bool = False) -> Tensors:
-    """Inputs and targets of every sample under `variants` augmentations (the first: none); with `after`,
+                  after: bool = False, paraphrase: bool = False) -> Tensors:
+    """Inputs and targets of every sample under `variants` augmentations (the first: none); with
+    `paraphrase`, each augmented variant also reads another seen phrasing of its sub-task; with `after`,
     the observations after each step instead (for the success classifier, one variant)."""
     from policies.shared.edge_gnn import graph_batch
 
-    index, text, text_mask = _text_table(samples, encoder)
+    instructions = (paraphrases(samples, variants, seed) if paraphrase
+                    else [[s.instruction] * variants for s in samples])
+    index, text, text_mask = _text_table([t for texts in instructions for t in texts], encoder)
     transforms = transforms_for(variants, seed, samples[0].depth.shape[0])
     rows: dict[str, list] = {k: [] for k in ("image", "text_index", "pick_px", "place_px", "hands", "completes",
                                              "success", "node_uv", "node_valid", "graphs")}
     scale = config.image_size / samples[0].camera.width
-    for sample in samples:
-        for transform in transforms:
+    for sample, texts in zip(samples, instructions):
+        for transform, instruction in zip(transforms, texts):
             seen = view(sample, transform, after=after)
             image = image_input(seen, config.image_size)
             rows["image"].append(torch.from_numpy(image_channels(image.heights, image.mask)).half())
-            rows["text_index"].append(index[sample.instruction])
+            rows["text_index"].append(index[instruction])
             rows["pick_px"].append(np.nan_to_num(seen.pick_px * scale, nan=0.0))
             rows["place_px"].append(np.nan_to_num(seen.place_px * scale, nan=0.0))
             rows["hands"].append(2 if sample.two_handed else 1)
@@ -214,8 +232,8 @@ def train_classifiers(model: OursModel, before: Tensors, after: Tensors, train_c
 def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "cpu", gnn_path: str | None = None,
                epochs: int = 60, variants: int = 8, text_encoder: str = "minilm", text_weights: str | None = None,
                batch_size: int = 32, lr: float = 3e-4, seed: int = 0,
-               threads: int = 2, demos: int | None = None, holdout_every: int = 10, quiet: bool = False,
-               command: str = "") -> dict[str, Any]:
+               threads: int = 2, demos: int | None = None, holdout_every: int = 10, paraphrase: bool = True,
+               quiet: bool = False, command: str = "") -> dict[str, Any]:
     """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png)."""
     from policies.shared.edge_gnn import load_edge_gnn
     from policies.shared.text import load_text_encoder
@@ -239,7 +257,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
         if gnn.config["nodes"] != config.nodes:
             raise ValueError(f"the edge GNN {gnn_path} was trained for K = {gnn.config['nodes']} nodes, the {config_name} "
                              f"configuration has K = {config.nodes}")
-    train_tensors = build_tensors(train_samples, config, variants, seed, encoder, gnn)
+    train_tensors = build_tensors(train_samples, config, variants, seed, encoder, gnn, paraphrase=paraphrase)
     validation_tensors = build_tensors(validation_samples, config, 1, seed, encoder, gnn)
     prepared_s = time.perf_counter() - started
     model = OursModel(config, gnn)
@@ -248,7 +266,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     out_path = Path(out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     identity = {"config": config.to_dict(), "dataset": dataset_hash(files), "variants": variants,
-                "holdout_every": holdout_every,
+                "holdout_every": holdout_every, "paraphrase": paraphrase,
                 "demos_per_family": per_family, "gnn": None if gnn_path is None else Path(gnn_path).name}
 
     def loss_fn(batch: torch.Tensor):
@@ -273,7 +291,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 "demos_per_family": min(per_family.values()), "demos": per_family, "dataset_hash": identity["dataset"],
                 "simulator": _simulator_of(files[0]), "text_encoder": config.text_encoder,
                 "text_encoder_name": encoder.name, "validation": metrics, "training_samples": len(train_samples),
-                "validation_samples": len(validation_samples), "variants": variants, "loop": asdict(loop),
+                "validation_samples": len(validation_samples), "variants": variants, "paraphrase": paraphrase, "loop": asdict(loop),
                 "seconds": round(training_s, 1), "preparation_seconds": round(prepared_s, 1), "threads": threads,
                 "cpu": platform.processor() or platform.machine(), "command": command,
                 "gnn": identity["gnn"], "torch": str(torch.__version__)}

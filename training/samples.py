@@ -33,6 +33,7 @@ class Sample:
     after_depth: np.ndarray    # the observation after the step
     after_mask: np.ndarray
     instruction: str
+    subtask: str               # the sub-task the instruction names (tasks.instructions)
     pick_px: np.ndarray        # (2, 2) per hand (u, v); hand 1 NaN when one-handed
     place_px: np.ndarray
     two_handed: bool
@@ -47,7 +48,7 @@ def is_validation(instance: int, every: int = VALIDATION_EVERY) -> bool:
 
 def samples_of(demo: Demonstration) -> list[Sample]:
     return [Sample(demo.family, demo.instance, t, demo.camera, demo.depth_m[t], demo.mask[t], demo.depth_m[t + 1],
-                   demo.mask[t + 1], demo.instruction[t], demo.pick_px[t], demo.place_px[t], bool(demo.two_handed[t]),
+                   demo.mask[t + 1], demo.instruction[t], demo.subtask[t], demo.pick_px[t], demo.place_px[t], bool(demo.two_handed[t]),
                    bool(demo.done[t]), demo.particles[t], demo.grasped_vertex[t])
             for t in demo.policy_steps()]
 
