@@ -102,6 +102,16 @@ def _parser() -> argparse.ArgumentParser:
     validate.add_argument("--tables-only", action="store_true",
                           help="rebuild the tables from the finished probe runs without simulating")
 
+    regress = commands.add_parser("regress", help="CI's regression check: a fixed set of episodes for the oracle, "
+                                                  "the probes and every shipped checkpoint, against reports/regression/")
+    regress.add_argument("--policies", type=_csv, default=None,
+                         help="comma-separated policy names or labels (default: the whole suite)")
+    regress.add_argument("--update", action="store_true", help="write the baselines instead of comparing")
+    regress.add_argument("--record", action="store_true", help="also write a GIF of every episode "
+                                                               "(runs under RUNS_ROOT-record/)")
+    regress.add_argument("--workers", type=int, default=None, help="worker processes (default: CPU count)")
+    regress.add_argument("--runs-root", default="runs/regress", help="where the suite's runs go (default runs/regress)")
+
     collect = commands.add_parser("collect", help="oracle demonstrations on the train seed stream, one HDF5 file per "
                                                   "family (resumable; verified when written and when read)")
     collect.add_argument("--demos", type=int, default=100, help="demonstrations per family (default 100)")
@@ -344,6 +354,19 @@ def _predict(args: argparse.Namespace) -> int:
     return 0
 
 
+def _regress(args: argparse.Namespace, command: str) -> int:
+    from benchmark.regress import regress
+    from benchmark.run.options import RunError
+
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    try:
+        return regress(args.policies, update=args.update, workers=args.workers, runs_root=args.runs_root,
+                       record=args.record, command=command)
+    except RunError as error:
+        raise UsageError(str(error)) from None
+
+
 TRAINABLE = ("edge-gnn", "ours", "ours-nograph")
 
 
@@ -422,6 +445,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _report(args, command)
         if args.command == "validate":
             return _validate(args, command)
+        if args.command == "regress":
+            return _regress(args, command)
         if args.command == "collect":
             return _collect(args)
         if args.command == "train":

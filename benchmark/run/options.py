@@ -33,6 +33,9 @@ class RunOptions:
     families: tuple[str, ...] | None = None      # None: all five, or those the instruction file covers
     splits: tuple[str, ...] | None = None        # None: all three, or "custom" with `instructions`
     instances: int = 50
+    # (family, split, instance) episodes to run instead of families x splits x range(instances), for a
+    # fixed selection (the regression suite, benchmark/regress.py); not combined with `instructions`.
+    episodes: tuple[tuple[str, str, int], ...] | None = None
     seed: int = 0
     mode: str = "arm"
     instructions: str | None = None

@@ -34,16 +34,18 @@ def episode_key(spec: TaskSpec) -> EpisodeKey:
 
 
 def episode_jobs(run_dir: Path, families: tuple[str, ...], splits: tuple[str, ...], instances: int, seed: int,
-                 mode: str, record: int, custom: tuple[Instruction, ...] | None) -> list[Job]:
+                 mode: str, record: int, custom: tuple[Instruction, ...] | None,
+                 episodes: tuple[tuple[str, str, int], ...] | None = None) -> list[Job]:
+    """Every (family, split, instance) of families x splits x range(instances), or the given `episodes`."""
+    if episodes is None:
+        episodes = tuple((f, s, i) for f in families for s in splits for i in range(instances))
     jobs: list[Job] = []
-    for family in families:
-        for split in splits:
-            for instance in range(instances):
-                spec = TaskSpec(family, instance, split, mode, seed)
-                index = len(jobs)
-                video = None
-                if index < record:
-                    video = str(run_dir / "videos" / f"{family}-{split}-{instance:03d}-seed{seed}.gif")
-                plan = tuple(plan_episode(spec, custom))
-                jobs.append(Job(index, spec, plan, reference_key(spec, plan), video))
+    for family, split, instance in episodes:
+        spec = TaskSpec(family, instance, split, mode, seed)
+        index = len(jobs)
+        video = None
+        if index < record:
+            video = str(run_dir / "videos" / f"{family}-{split}-{instance:03d}-seed{seed}.gif")
+        plan = tuple(plan_episode(spec, custom))
+        jobs.append(Job(index, spec, plan, reference_key(spec, plan), video))
     return jobs

@@ -107,9 +107,10 @@ def _cpu_model() -> str:
 
 def run_config(*, policy: str, policy_class: type, policy_options: dict[str, Any], checkpoint: str | None,
                families: tuple[str, ...], splits: tuple[str, ...], instances: int, seed: int, mode: str,
-               instructions: str | None) -> dict:
+               instructions: str | None, episodes: list[list] | None = None) -> dict:
     """Everything that decides a run's results; its hash names the run folder."""
-    return {
+    selection = {} if episodes is None else {"episodes": episodes}
+    return {**selection,
         "policy": policy, "policy_options": dict(policy_options),
         "checkpoint": file_entry(checkpoint),
         "families": list(families), "splits": list(splits), "instances": instances,

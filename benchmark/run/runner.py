@@ -60,6 +60,8 @@ class RunResult:
 
 
 def _families_and_splits(options: RunOptions) -> tuple[tuple[str, ...], tuple[str, ...], tuple[Instruction, ...] | None]:
+    if options.episodes is not None:
+        return _checked_episodes(options)
     families = check_names(FAMILY_IDS if options.families is None else tuple(options.families), FAMILY_IDS, "family")
     if options.instructions is None:
         splits = check_names(SPLITS if options.splits is None else tuple(options.splits), SPLITS, "split")
@@ -81,6 +83,22 @@ def _families_and_splits(options: RunOptions) -> tuple[tuple[str, ...], tuple[st
     return families, (CUSTOM_SPLIT,), custom
 
 
+def _checked_episodes(options: RunOptions) -> tuple[tuple[str, ...], tuple[str, ...], None]:
+    if options.instructions is not None:
+        raise RunError("an episode selection is run on the benchmark's splits, not with an instruction file")
+    if not options.episodes:
+        raise RunError("the episode selection is empty")
+    for family, split, instance in options.episodes:
+        check_names((family,), FAMILY_IDS, "family")
+        check_names((split,), SPLITS, "split")
+        if not isinstance(instance, int) or instance < 0:
+            raise RunError(f"episode ({family}, {split}, {instance!r}): the instance must be an integer >= 0")
+    if len(set(options.episodes)) != len(options.episodes):
+        raise RunError("the episode selection names an episode twice")
+    return (check_names(tuple(e[0] for e in options.episodes), FAMILY_IDS, "family"),
+            check_names(tuple(e[1] for e in options.episodes), SPLITS, "split"), None)
+
+
 def prepare(options: RunOptions) -> Prepared:
     """Checks everything, loads the policy once, builds the configuration and the episode list."""
     check_numbers(options)
@@ -91,14 +109,15 @@ def prepare(options: RunOptions) -> Prepared:
     policy = load_checked_policy(options.policy, options.checkpoint, options.policy_options)
     config = run_config(policy=options.policy, policy_class=type(policy), policy_options=dict(options.policy_options),
                         checkpoint=options.checkpoint, families=families, splits=splits, instances=options.instances,
-                        seed=options.seed, mode=options.mode, instructions=options.instructions)
+                        seed=options.seed, mode=options.mode, instructions=options.instructions,
+                        episodes=None if options.episodes is None else [list(e) for e in options.episodes])
     digest = config_hash(config)
     safe_name = "".join(c if c.isalnum() or c in "-_." else "_" for c in options.policy)
     run_dir = Path(options.out) if options.out else Path(options.runs_root) / f"{safe_name}-{options.mode}-{digest[:8]}"
     check_folder(run_dir, "run folder")
     prepared = Prepared(options, config, digest, package_versions(), run_dir, policy, custom)
     prepared.jobs = episode_jobs(run_dir, families, splits, options.instances, options.seed, options.mode,
-                                 options.record, custom)
+                                 options.record, custom, options.episodes)
     return prepared
 
 
