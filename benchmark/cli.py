@@ -167,6 +167,9 @@ def _parser() -> argparse.ArgumentParser:
     speed.add_argument("--workers", type=_csv, default=None,
                        help="instead: oracle episodes per minute with each of these worker counts, e.g. 1,2 "
                             "(every family x --instances, first mode of --modes)")
+    speed.add_argument("--compare", nargs=2, metavar=("BASELINE", "NEW"), default=None,
+                       help="instead: compare two pytest-benchmark results (files, or a storage folder's newest) "
+                            "as ratios to the reference workload of each run (tox -e speed)")
     return parser
 
 
@@ -406,6 +409,13 @@ def _train(args: argparse.Namespace, command: str) -> int:
 
 
 def _speed(args: argparse.Namespace) -> int:
+    if args.compare is not None:
+        compare = _lead_module("benchmark.speed", "format_benchmark_comparison")
+        try:
+            print(compare(*args.compare))
+        except (FileNotFoundError, ValueError, KeyError) as error:
+            raise UsageError(f"--compare: {error}") from None
+        return 0
     _check(args.families, FAMILY_IDS, "family")
     _check(args.modes, MODES, "mode")
     for name in ("instances", "repeats"):

@@ -5,8 +5,10 @@ from the same run; these machines are noisy.
 """
 from __future__ import annotations
 
+import json
 import statistics
 import time
+from pathlib import Path
 
 from tasks.families import FAMILY_IDS
 
@@ -106,4 +108,51 @@ def format_throughput(rows: list[dict]) -> str:
             if row is not base:
                 lines.append(f"{row['workers']} workers: {row['episodes_per_min'] / base['episodes_per_min']:.2f}x "
                              f"the throughput of one")
+    return "\n".join(lines)
+
+
+# -- pytest-benchmark results (benchmarks/, `tox -e speed`) ------------------------------------------------
+REFERENCE_BENCHMARK = "test_reference_workload"
+
+
+def benchmark_file(path: str | Path) -> Path:
+    """A pytest-benchmark JSON file, or the newest one under a storage folder."""
+    path = Path(path)
+    if path.is_dir():
+        found = sorted(path.rglob("*.json"), key=lambda p: p.name)
+        if not found:
+            raise FileNotFoundError(f"no pytest-benchmark JSON file under {path}")
+        return found[-1]
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such pytest-benchmark JSON file")
+    return path
+
+
+def benchmark_ratios(path: str | Path) -> tuple[str, dict[str, tuple[float, float]]]:
+    """(cpu, {benchmark: (median seconds, median / the reference workload's median)})."""
+    data = json.loads(benchmark_file(path).read_text())
+    medians = {b["name"]: float(b["stats"]["median"]) for b in data["benchmarks"]}
+    if REFERENCE_BENCHMARK not in medians:
+        raise ValueError(f"{path} has no {REFERENCE_BENCHMARK}: ratios need the reference measured in the same run")
+    reference = medians[REFERENCE_BENCHMARK]
+    cpu = data.get("machine_info", {}).get("cpu", {}).get("brand_raw", "unknown CPU")
+    return cpu, {name: (median, median / reference) for name, median in medians.items()}
+
+
+def format_benchmark_comparison(baseline: str | Path, new: str | Path) -> str:
+    """Each benchmark's median and its ratio to the reference workload, now and in the baseline. Timing
+    is reported, never judged: a ratio that doubled is worth a look, not a failed build."""
+    old_cpu, old = benchmark_ratios(baseline)
+    new_cpu, now = benchmark_ratios(new)
+    lines = [f"speed: now ({new_cpu}) against {benchmark_file(baseline)} ({old_cpu}); "
+             f"ratio = median / median of {REFERENCE_BENCHMARK} in the same run",
+             f"{'benchmark':<42}{'median now':>12}{'ratio now':>11}{'ratio then':>12}{'change':>9}"]
+    for name in sorted(now, key=lambda n: now[n][1]):
+        median, ratio = now[name]
+        then = old.get(name)
+        change = f"{ratio / then[1]:.2f}x" if then else "new"
+        then_text = f"{then[1]:.2f}" if then else "-"
+        lines.append(f"{name:<42}{1000 * median:>10.2f}ms{ratio:>11.2f}{then_text:>12}{change:>9}")
+    for name in sorted(set(old) - set(now)):
+        lines.append(f"{name:<42}{'not run':>12}")
     return "\n".join(lines)

@@ -62,6 +62,21 @@ def _observations() -> dict[str, Observation]:
     return observations
 
 
+def _top_logits(runtime, observation: Observation, k: int = 5) -> dict[str, list]:
+    """The network's five best pick and place candidates per hand: their indices and logits."""
+    import torch
+
+    with torch.inference_mode():
+        out = runtime.model(**runtime.inputs(observation))
+    top = {}
+    for head in ("pick", "place"):
+        logits = out[f"{head}_logits"][0].masked_fill(~out[f"{head}_valid"][0][None], float("-inf")).float()
+        values, indices = logits.topk(k, dim=-1)
+        top[f"{head}_top_candidates"] = indices.tolist()
+        top[f"{head}_top_logits"] = values.numpy().round(3).tolist()
+    return top
+
+
 @pytest.mark.parametrize("name", ["ours", "ours-nograph"])
 def test_a_packaged_checkpoint_gives_its_golden_outputs(name: str) -> None:
     from policies.learned.ours.modeling import file_sha256
@@ -74,7 +89,7 @@ def test_a_packaged_checkpoint_gives_its_golden_outputs(name: str) -> None:
         p = runtime.predict(observation)
         results[family] = {"pick_px": p.pick_px.round(3).tolist(), "place_px": p.place_px.round(3).tolist(),
                            "two_handed": round(p.two_handed, 4), "completes": round(p.completes, 4),
-                           "success": round(p.success, 4)}
+                           "success": round(p.success, 4), **_top_logits(runtime, observation)}
     golden_file = GOLDEN / f"{name}.json"
     sha = file_sha256(checkpoint)
     if UPDATE:
@@ -91,3 +106,6 @@ def test_a_packaged_checkpoint_gives_its_golden_outputs(name: str) -> None:
         assert np.allclose(got["place_px"], expected["place_px"], atol=0.01), (family, got, expected)
         for key in ("two_handed", "completes", "success"):
             assert abs(got[key] - expected[key]) < 1e-3, (family, key, got[key], expected[key])
+        for head in ("pick", "place"):
+            assert got[f"{head}_top_candidates"] == expected[f"{head}_top_candidates"], (family, head)
+            assert np.allclose(got[f"{head}_top_logits"], expected[f"{head}_top_logits"], atol=0.01), (family, head)
