@@ -91,7 +91,9 @@ def test_custom_split_follows_the_standard_splits(tmp_path: Path) -> None:
     run = make_summary(policy="oracle", mode="picker", config_hash="c0ffee", versions={}, command="bench run",
                        episodes=records[:1], throughput={"episodes_per_min": 1.0, "actions_per_min": 4.0, "wall_s": 60.0})
     build_reports([write_summary(tmp_path / "run", run).parent], tmp_path / "out", REPORT_COMMAND, instruction_counts={})
-    assert "| custom instructions | R1 | oracle |" in (tmp_path / "out" / "table2.md").read_text()
+    table2 = (tmp_path / "out" / "table2.md").read_text()
+    custom = table2[table2.index("(custom instructions), %"):]
+    assert "| oracle [R1] | — | picker | 100.0 |" in custom
 
 
 def test_summary_rows_rejects_bad_records() -> None:
@@ -165,17 +167,22 @@ def test_build_reports_writes_all_files(tmp_path: Path) -> None:
     ours = load_summary(run_dirs[0])
     corner_seen = next(r for r in ours["rows"] if (r["family"], r["split"]) == ("corner", "seen"))
     lo, hi = corner_seen["ci95"]
-    cell = (f"{100 * corner_seen['success_rate']:.1f}% ({corner_seen['successes']}/50, "
-            f"CI {100 * lo:.1f}–{100 * hi:.1f})")
     table2 = (out / "table2.md").read_text()
-    assert cell in table2
-    assert "(50/50" in table2  # the oracle rows
-    assert "paper %" in table2
-    # ours, 100 demos, unseen-tasks, corner: the paper's 36.0 must sit in the paper column.
-    unseen_task_row = next(line for line in table2.splitlines() if line.startswith("| unseen tasks | R1 |"))
-    assert f"| {PAPER_TABLE_II['Ours (full method)']['unseen-tasks']['corner'][100]:.1f} |" in unseen_task_row
-    oracle_row = next(line for line in table2.splitlines() if line.startswith("| seen instructions | R2 |"))
-    assert "—" in oracle_row  # the oracle has no paper row
+    # The paper's layout: a block per split, percent only, n in the column head, the interval in Table II-i.
+    seen = table2[table2.index("(seen instructions), %"):table2.index("(unseen instructions), %")]
+    assert "| Method | Demos | Mode | corner (n=50) |" in seen
+    ours_row = next(line for line in seen.splitlines() if line.startswith("| ours [R1] | 100 |"))
+    assert f"| {100 * corner_seen['success_rate']:.1f} |" in ours_row and "CI" not in ours_row
+    intervals = table2[table2.index("Table II-i"):]
+    assert f"{corner_seen['successes']}/50: {100 * lo:.1f}–{100 * hi:.1f}" in intervals
+    # ours, 100 demos, unseen tasks: the paper's row follows ours, with its 36.0 for the corner.
+    unseen = table2[table2.index("(unseen tasks), %"):table2.index("Table II-i")]
+    lines = unseen.splitlines()
+    ours_index = next(i for i, line in enumerate(lines) if line.startswith("| ours [R1] |"))
+    paper_row = lines[ours_index + 1]
+    assert paper_row.startswith("| paper: Ours (full method) | 100 |")
+    assert f"| {PAPER_TABLE_II['Ours (full method)']['unseen-tasks']['corner'][100]:.1f} |" in paper_row
+    assert not any(line.startswith("| paper:") and "oracle" in line for line in lines)   # no paper oracle
 
     table1 = (out / "table1.md").read_text()
     assert "| corner | 10 | 11 | 12 | 192 | 48 | 64 |" in table1
@@ -260,5 +267,8 @@ def test_privileged_policies_and_the_rules_are_marked_from_the_summary(tmp_path:
                               "iou": {"name": "iou-final", "text": "IoU"}})
     build_reports([write_summary(tmp_path / "run", run).parent], tmp_path / "out", REPORT_COMMAND, instruction_counts={})
     table = (tmp_path / "out" / "table2.md").read_text()
-    assert "| noisy-oracle sigma_mm=3† |" in table and "`rule-x`: a made-up rule" in table
-    assert "100.0% (1/1" in table and "0.0% (0/1" in table   # headline and paper's rule differ here
+    assert "`rule-x`: a made-up rule" in table
+    headline = table[:table.index("Table II-b")]
+    paper_rule = table[table.index("Table II-b"):table.index("Table II-c")]
+    assert "| noisy-oracle sigma_mm=3† [R1] | — | arm | 100.0 |" in headline
+    assert "| noisy-oracle sigma_mm=3† [R1] | — | arm | 0.0 |" in paper_rule   # headline and paper's rule differ

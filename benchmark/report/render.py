@@ -15,6 +15,7 @@ class Table:
     notes: list[str] = field(default_factory=list)
     rule_before: set[int] = field(default_factory=set)  # row indices preceded by \midrule
     wide: bool = False
+    hover: list[list[str]] | None = None   # per cell, what the HTML page shows on hover ("" for nothing)
 
 
 def _markdown_cell(text: str) -> str:

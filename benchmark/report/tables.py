@@ -65,10 +65,6 @@ def _pct(fraction: float) -> str:
     return f"{100.0 * fraction:.1f}"
 
 
-def _rate_cell(successes: int, episodes: int, rate: float, ci: list[float]) -> str:
-    return f"{_pct(rate)}% ({successes}/{episodes}, CI {_pct(ci[0])}–{_pct(ci[1])})"
-
-
 def demos_text(demos: int | None) -> str:
     return NO_VALUE if demos is None else str(demos)
 
@@ -143,94 +139,128 @@ def rule_threshold(runs: list[Run], key: str, field: str) -> float | None:
     return values.pop() if len(values) == 1 else None
 
 
-def table_two(runs: list[Run]) -> list[Table]:
-    """Success (headline rule), the paper's rule, IoU success, and error/failure tables, by split like the paper."""
-    ident = ["Split", "Run", "Policy", "Demos", "Mode"]
-    header_main = list(ident)
-    for family in FAMILY_IDS:
-        header_main += [FAMILY_TITLES[family], f"{FAMILY_TITLES[family]}, paper %"]
-    header_plain = ident + [FAMILY_TITLES[f] for f in FAMILY_IDS]
+def _method_cells(run: Run) -> list[str]:
+    return [f"{_policy_text(run)} [{run.run_id}]", demos_text(run.demos), run.summary["mode"]]
 
-    main_rows: list[list[str]] = []
-    paper_rows: list[list[str]] = []
-    iou_rows: list[list[str]] = []
-    error_rows: list[list[str]] = []
-    breaks: set[int] = set()
+
+def _family_header(runs: list[Run], split: str) -> tuple[list[str], dict[str, bool]]:
+    """Family columns with n in the head where every run has the same n there (else n goes in the cells)."""
+    header, uniform = [], {}
+    for family in FAMILY_IDS:
+        ns = {row["episodes"] for run in runs if (row := run.row(family, split)) is not None}
+        uniform[family] = len(ns) == 1
+        header.append(f"{FAMILY_TITLES[family]} (n={ns.pop()})" if len(ns) == 1 else FAMILY_TITLES[family])
+    return header, uniform
+
+
+def _split_table(runs: list[Run], split: str, title: str, successes: str, rate: str, ci: str,
+                 with_paper: bool) -> Table:
+    """One split as the paper prints it: a row per run (policy, demos, mode), a column per family, success
+    in percent; the interval of each cell rides along as its hover text (HTML) and in Table II-i; with
+    `with_paper`, the paper's row for the same method and demos follows ours where the paper has one."""
+    split_runs = _runs_in_split(runs, split)
+    families, uniform = _family_header(split_runs, split)
+    rows, hover = [], []
+    for run in split_runs:
+        cells, tips = _method_cells(run), ["", "", ""]
+        for family in FAMILY_IDS:
+            row = run.row(family, split)
+            if row is None:
+                cells.append(NO_VALUE)
+                tips.append("")
+                continue
+            n = "" if uniform[family] else f" (n={row['episodes']})"
+            cells.append(f"{_pct(row[rate])}{n}")
+            tips.append(f"{row[successes]}/{row['episodes']}, Wilson 95% CI {_pct(row[ci][0])}–{_pct(row[ci][1])}")
+        rows.append(cells)
+        hover.append(tips)
+        paper = [paper_success(run.policy, run.demos, split, f) for f in FAMILY_IDS]
+        if with_paper and any(p is not None for p in paper):
+            rows.append([f"paper: {POLICY_TO_PAPER_METHOD[run.policy]}", demos_text(run.demos), "SoftGym"]
+                        + [NO_VALUE if p is None else f"{p:.1f}" for p in paper])
+            hover.append([""] * len(rows[-1]))
+    return Table(f"{title} ({SPLIT_TITLES[split]}), %", ["Method", "Demos", "Mode"] + families, rows,
+                 hover=hover)
+
+
+def _interval_table(runs: list[Run]) -> Table:
+    rows, breaks = [], set()
     for split in EPISODE_SPLITS:
         split_runs = _runs_in_split(runs, split)
-        if split_runs and main_rows:
-            breaks.add(len(main_rows))
+        if split_runs and rows:
+            breaks.add(len(rows))
         for run in split_runs:
-            lead = [SPLIT_TITLES[split], run.run_id, _policy_text(run), demos_text(run.demos), run.summary["mode"]]
-            main, paper_rule, iou, error = list(lead), list(lead), list(lead), list(lead)
+            cells = [SPLIT_TITLES[split]] + _method_cells(run)[:1]
             for family in FAMILY_IDS:
                 row = run.row(family, split)
-                paper = paper_success(run.policy, run.demos, split, family)
-                if row is None:
-                    for cells in (main, paper_rule, iou, error):
-                        cells.append(NO_VALUE)
-                else:
-                    main.append(_rate_cell(row["successes"], row["episodes"], row["success_rate"], row["ci95"]))
-                    paper_rule.append(_rate_cell(row["paper_successes"], row["episodes"], row["paper_success_rate"],
-                                                 row["paper_ci95"]))
-                    iou.append(_rate_cell(row["iou_successes"], row["episodes"], row["iou_success_rate"], row["iou_ci95"]))
-                    mean_error = row["mean_error_m"]
-                    error_text = NO_VALUE if mean_error is None else f"{1000.0 * mean_error:.1f} mm"
-                    error.append(f"{error_text}; {row['failed_episodes']} failed")
-                main.append(NO_VALUE if paper is None else f"{paper:.1f}")
-            main_rows.append(main)
-            paper_rows.append(paper_rule)
-            iou_rows.append(iou)
-            error_rows.append(error)
+                cells.append(NO_VALUE if row is None else
+                             f"{row['successes']}/{row['episodes']}: {_pct(row['ci95'][0])}–{_pct(row['ci95'][1])}")
+            rows.append(cells)
+    return Table("Table II-i: successes / episodes and Wilson 95% intervals (%) of Table II",
+                 ["Split", "Method"] + [FAMILY_TITLES[f] for f in FAMILY_IDS], rows,
+                 ["Headline rule, as Table II."], breaks)
 
-    cells_note = "Cells: success rate (successes/episodes, Wilson 95% CI in %)."
-    iou_threshold = rule_threshold(runs, "iou", "iou")
-    iou_title = "mask IoU" + ("" if iou_threshold is None else f" > {iou_threshold:g}")
-    privileged_note = (f"{PRIVILEGED_MARK} the policy read the true simulator state (the oracle, the probe policies): "
-                       "a check of the benchmark, not a method.")
+
+def table_two(runs: list[Run]) -> list[Table]:
+    """Table II as the paper prints it (one block per split, success in percent, the paper's row beside
+    ours), its intervals, and the same layout under the paper's rule and the IoU rule; errors and failures."""
     main_notes = [
         *(f"Success (headline rule) {text}." for text in rule_notes(runs, "success")),
-        "Episodes count when their plan gives the policy at least one move; failed episodes are non-successes.",
-        cells_note,
-        "Columns marked \"paper %\" quote the paper's Table II for the mapped method "
-        "(ours → Ours (full method), ours-nograph → Ours (w/o graph), cliport → CLIPort, "
-        "foldsformer → Foldsformer) trained with the same number of demonstrations (100 or 1000); "
-        f"{NO_VALUE} where the paper has no such number (oracle and random have no paper row; "
-        "the paper reports Foldsformer on seen instructions only).",
-        "The paper's success rule differs (see Table II-b and \"Differences from the paper\"), so the paper "
-        "columns are context, not a like-for-like comparison.",
-        privileged_note,
+        "Episodes count when their plan gives the policy at least one move; failed episodes are non-successes. "
+        "n: episodes per cell (in the column head when every row has the same n). Intervals: Table II-i, "
+        "or hover over a cell in index.html.",
+        "\"paper:\" rows quote the paper's Table II for the mapped method (ours → Ours (full method), "
+        "ours-nograph → Ours (w/o graph), cliport → CLIPort, foldsformer → Foldsformer) trained with the same "
+        "number of demonstrations, in SoftGym/FleX under the paper's final-state rule: context, not a "
+        "like-for-like comparison (see Table II-b and \"Differences from the paper\").",
+        f"{PRIVILEGED_MARK} the policy read the true simulator state (the oracle, the probe policies): "
+        "a check of the benchmark, not a method.",
     ]
     if _runs_in_split(runs, CUSTOM_SPLIT):
         main_notes.append("Custom instructions: the phrasings of an instruction file given to "
                           "`bench run --instructions FILE`; the paper has no such split.")
-    return [
-        Table("Table II: success rate per family and split", header_main, main_rows, main_notes, breaks, wide=True),
-        Table("Table II-b: success under the paper's rule (reported alongside)", header_plain, paper_rows,
-              [*(f"The paper's rule {text}." for text in rule_notes(runs, "paper")), cells_note,
-               "`bench validate` (reports/validity.md) shows why it is not the headline rule: it rejects the "
-               "oracle with millimetres of noise and passes policies that fold nothing or the wrong corner."],
-              breaks, wide=True),
-        Table(
-            f"Table II-c: {iou_title} against the oracle rollout (reported alongside)",
-            header_plain,
-            iou_rows,
-            [*(f"IoU rule {text}." for text in rule_notes(runs, "iou")),
-             "Cells: IoU success rate (successes/episodes, Wilson 95% CI in %). The paper uses this metric "
-             "only on the real robot."],
-            breaks,
-            wide=True,
-        ),
-        Table(
-            "Table II-d: mean final particle error and failed episodes",
-            header_plain,
-            error_rows,
-            ["Mean over episodes that reported an error (final state vs the oracle's full rollout); failed "
-             "episodes (e.g. unstable simulation) count as non-successes in Table II."],
-            breaks,
-            wide=True,
-        ),
-    ]
+    splits = [split for split in EPISODE_SPLITS if _runs_in_split(runs, split)]
+    main = [_split_table(runs, split, "Table II: success rate", "successes", "success_rate", "ci95", True)
+            for split in splits]
+    if main:
+        main[-1].notes = main_notes
+    paper_rule = [_split_table(runs, split, "Table II-b: success under the paper's rule", "paper_successes",
+                               "paper_success_rate", "paper_ci95", False) for split in splits]
+    if paper_rule:
+        paper_rule[-1].notes = [*(f"The paper's rule {text}." for text in rule_notes(runs, "paper")),
+                                "`bench validate` (reports/validity.md) shows why it is not the headline rule: it "
+                                "rejects the oracle with millimetres of noise and passes policies that fold nothing "
+                                "or the wrong corner."]
+    iou_threshold = rule_threshold(runs, "iou", "iou")
+    iou_title = "mask IoU" + ("" if iou_threshold is None else f" > {iou_threshold:g}")
+    iou = [_split_table(runs, split, f"Table II-c: {iou_title} against the oracle rollout", "iou_successes",
+                        "iou_success_rate", "iou_ci95", False) for split in splits]
+    if iou:
+        iou[-1].notes = [*(f"IoU rule {text}." for text in rule_notes(runs, "iou")),
+                         "The paper uses this metric only on the real robot."]
+    return [*main, _interval_table(runs), *paper_rule, *iou, _error_table(runs)]
+
+
+def _error_table(runs: list[Run]) -> Table:
+    rows, breaks = [], set()
+    for split in EPISODE_SPLITS:
+        split_runs = _runs_in_split(runs, split)
+        if split_runs and rows:
+            breaks.add(len(rows))
+        for run in split_runs:
+            cells = [SPLIT_TITLES[split]] + _method_cells(run)[:1]
+            for family in FAMILY_IDS:
+                row = run.row(family, split)
+                if row is None:
+                    cells.append(NO_VALUE)
+                    continue
+                error = NO_VALUE if row["mean_error_m"] is None else f"{1000.0 * row['mean_error_m']:.1f} mm"
+                cells.append(f"{error}; {row['failed_episodes']} failed")
+            rows.append(cells)
+    return Table("Table II-d: mean final particle error and failed episodes",
+                 ["Split", "Method"] + [FAMILY_TITLES[f] for f in FAMILY_IDS], rows,
+                 ["Mean over episodes that reported an error (final state vs the oracle's full rollout); failed "
+                  "episodes (e.g. unstable simulation) count as non-successes in Table II."], breaks)
 
 
 def _scaled(value: float, scale: float) -> str:
