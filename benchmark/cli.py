@@ -88,6 +88,9 @@ def _parser() -> argparse.ArgumentParser:
     report = commands.add_parser("report", help="paper-style tables and figures from run folders")
     report.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
     report.add_argument("--out", default="reports", help="output folder (default reports/)")
+    report.add_argument("--images", default="all", choices=("all", "failed", "none"),
+                        help="which episodes of index.html's browser get depth pictures, made by replaying "
+                             "them once (default all; failed: only the policy's failures)")
 
     validate = commands.add_parser("validate", help="run the probe policies and write the success rule's validity "
                                                     "table (reports/validity.md, .tex)")
@@ -285,14 +288,22 @@ def _report(args: argparse.Namespace, command: str) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} is a file, not a folder")
+    def progress(done: int, total: int) -> None:
+        if sys.stderr.isatty() or done == total:
+            end = "\n" if done == total else ""
+            print(f"\rbench report: episodes for index.html {done}/{total}", end=end, file=sys.stderr, flush=True)
+
     try:
-        written = build_reports([Path(d) for d in args.run_dirs], out, command)
+        written = build_reports([Path(d) for d in args.run_dirs], out, command, images=args.images,
+                                progress=progress)
     except (SummaryError, FileNotFoundError) as error:
         raise UsageError(str(error)) from None
     except OSError as error:   # e.g. an output file that cannot be written
         raise UsageError(f"{error.filename}: {error.strerror}") from None
     for path in written:
         print(path)
+    print(f"report: open {out / 'index.html'} in a browser (tables, figures, every episode); "
+          f"Markdown and LaTeX tables beside it")
     return 0
 
 

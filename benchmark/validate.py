@@ -11,6 +11,7 @@ share their oracle references through the runs' reference cache.
 """
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -99,11 +100,15 @@ def validate(options: ValidateOptions, stdout: TextIO) -> tuple[bool, list[Path]
     tables, all_met = validity_tables(results, options, elapsed)
     out = Path(options.out)
     out.mkdir(parents=True, exist_ok=True)
-    paths = [out / "validity.md", out / "validity.tex"]
+    paths = [out / "validity.md", out / "validity.tex", out / "validity.json"]
     paths[0].write_text(render_markdown(tables) + f"\nProduced by: `{options.command}`\n", encoding="utf-8")
     paths[1].write_text(render_latex(tables), encoding="utf-8")
+    # For `bench report`'s index.html, which shows the validity table beside Tables I-III.
+    paths[2].write_text(json.dumps({"command": options.command, "tables": [t.to_dict() for t in tables]}, indent=1)
+                        + "\n", encoding="utf-8")
     stdout.write(render_markdown(tables[:1]) + "\n")   # the overview; the cells are in the file
-    stdout.write(("all targets met" if all_met else "some targets NOT met") + f"; wrote {paths[0]} and {paths[1]}\n")
+    stdout.write(("all targets met" if all_met else "some targets NOT met") + f"; wrote {paths[0]}, {paths[1]} "
+                 f"and {paths[2]} (bench report puts it into index.html)\n")
     return all_met, paths
 
 

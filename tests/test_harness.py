@@ -183,7 +183,7 @@ def test_custom_instructions_give_a_summary_and_a_report(tmp_path: Path) -> None
     assert [(r["family"], r["split"], r["episodes"], r["successes"]) for r in rows] == [("corner", "custom", 1, 1)]
     assert all(r["success_rate"] == 1.0 for r in rows)
     assert bench("report", out, "--out", tmp_path / "reports") == 0
-    assert "| custom instructions | R1 | oracle† |" in (tmp_path / "reports" / "table2.md").read_text()
+    assert "| oracle† [R1] | — | picker | 100.0 |" in (tmp_path / "reports" / "table2.md").read_text()
 
 
 # ---------------------------------------------------------------------------------------------------

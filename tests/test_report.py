@@ -158,7 +158,7 @@ def test_build_reports_writes_all_files(tmp_path: Path) -> None:
     written = build_reports(run_dirs, out, REPORT_COMMAND, instruction_counts=counts)
 
     expected = {f"table{i}.{ext}" for i in (1, 2, 3) for ext in ("md", "tex")}
-    expected |= {"README.md", "success_by_family.png", "latency_vs_flops.png"}
+    expected |= {"README.md", "success_by_family.png", "latency_vs_flops.png", "index.html"}
     assert {p.name for p in written} == expected
     assert all(p.is_file() and p.stat().st_size > 0 for p in written)
     for png in ("success_by_family.png", "latency_vs_flops.png"):

@@ -122,6 +122,8 @@ def build_reports(
     command: str,
     *,
     instruction_counts: InstructionCounts | None = None,
+    images: str = "all",
+    progress=None,
 ) -> list[Path]:
     """Write Tables I-III (Markdown + LaTeX), figures and README.md into ``out_dir``.
 
@@ -131,7 +133,10 @@ def build_reports(
     ``family -> split -> int`` or a callable returning one) supplies Table I; by default the
     counts come from ``tasks.instructions.instruction_set``.
 
-    Returns the written paths (tables, figures, then README.md).
+    ``images`` ("all", "failed", "none") says which episodes of the browser in index.html get their
+    pictures (replayed once, then reused); ``progress(done, total)`` is told as episodes are prepared.
+
+    Returns the written paths (tables, figures, README.md, then index.html).
     """
     if not run_dirs:
         raise ValueError("build_reports needs at least one run folder")
@@ -222,4 +227,22 @@ def build_reports(
         "",
     ]
     write("README.md", "\n".join(readme))
+    written.append(_write_html(runs, out_dir, command, table_sets, written, images, progress))
     return written
+
+
+def _write_html(runs: list[Run], out_dir: Path, command: str, table_sets: dict, written: list[Path], images: str,
+                progress) -> Path:
+    import json
+
+    from benchmark.report.episodes import browser_episodes
+    from benchmark.report.html import write_index
+    from benchmark.report.render import Table
+
+    sections = [("Table I", table_sets["table1"]), ("Table II", table_sets["table2"]), ("Table III", table_sets["table3"])]
+    validity = out_dir / "validity.json"
+    if validity.is_file():   # written by `bench validate` into the same folder
+        sections.append(("Validity", [Table.from_dict(t) for t in json.loads(validity.read_text())["tables"]]))
+    figures = [p.name for p in written if p.suffix == ".png" and p.parent == out_dir]
+    episodes, weight = browser_episodes(runs, out_dir, images, progress)
+    return write_index(out_dir, command, sections, figures, episodes, weight)

@@ -18,6 +18,16 @@ class Table:
     hover: list[list[str]] | None = None   # per cell, what the HTML page shows on hover ("" for nothing)
 
 
+    def to_dict(self) -> dict:
+        return {"title": self.title, "header": self.header, "rows": self.rows, "notes": self.notes,
+                "rule_before": sorted(self.rule_before), "wide": self.wide, "hover": self.hover}
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "Table":
+        return cls(values["title"], values["header"], values["rows"], values.get("notes", []),
+                   set(values.get("rule_before", [])), values.get("wide", False), values.get("hover"))
+
+
 def _markdown_cell(text: str) -> str:
     return text.replace("|", "\\|")
 
