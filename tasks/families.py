@@ -180,7 +180,7 @@ def _tshirt_family() -> Family:
 # edge then tucked under the other leg (3-9 % of it in the oracle's own fold, against 0-1 %).
 # The waist-to-hem fold keeps 0.4 m/s: at 0.3 its loop stood 48-76 mm high instead of 41-67 (picker,
 # instances 0-3); at 0.5 its corners slid on by up to 50 mm where they had stopped within 2-8 mm (arm,
-# instances 0, 4 and 5 of 0-7). The slower leg fold lands less exactly on the other leg (README, fold fidelity).
+# instances 0, 4 and 5 of 0-7). The slower leg fold lands less exactly on the other leg (docs/simulation.md, fold fidelity).
 # The leg fold's arc rises to 0.8 of the fold radius. After a half circle a hump stood up to 33 mm high
 # along the folded leg when the grippers opened; as it fell, the hem end of the leg slid on by 44-50 mm,
 # off the other leg onto the table. After the lower arc the grasped corners end at most 13 mm from

@@ -1,6 +1,6 @@
 """Physical sanity of every family's oracle episode, determinism of every registered task, instability.
 
-Bounds (also in the README):
+Bounds (also in docs/simulation.md):
 - no folded layer passes through another: after every move at most 5 % of the flap (measured 0-1 %
   over 3 instances of each family) lies less than one vertex radius above the surface of the layer
   beneath, interpolated over that layer's triangles; without self-collision it is 47-93 %;
@@ -146,7 +146,7 @@ def test_picked_keypoint_reaches_its_target(oracle_episode):
 # asks for 1 cm in every family. Picker mode, instance 1: corner 2.3 mm, half 0.8 (16.2 before its lower
 # arc), trousers 3.5 (46.1 before the leg fold's lower arc; in arm mode the waist-to-hem fold's corners
 # still slide on by up to 50 mm). The triangle's and T-shirt's bounds guard today's values (19.6 and
-# 12.3 mm; the triangle's 15.2 when it carried at 0.4 m/s, the T-shirt's 18.2 at 250 vertices; README
+# 12.3 mm; the triangle's 15.2 when it carried at 0.4 m/s, the T-shirt's 18.2 at 250 vertices; docs/simulation.md
 # "What is still not crisp") until their slides are fixed.
 SETTLED_OFFSET_BOUND_M = {"corner": 0.01, "triangle": 0.025, "half": 0.01, "tshirt": 0.02, "trousers": 0.01}
 
@@ -338,7 +338,7 @@ def test_the_oracle_stops_short_only_of_a_target_on_the_outline():
 # ---------------------------------------------------------------------------------------------------
 # Fold fidelity: the oracle's folds against the ideal (paper) folds of the flat mesh (tasks.fidelity)
 # ---------------------------------------------------------------------------------------------------
-# Measured on instance 1 of each family (picker mode) and on instances 0 and 1 in the README's table;
+# Measured on instance 1 of each family (picker mode) and on instances 0 and 1 in docs/simulation.md's table;
 # bounds leave a margin for other instances. Multi-layer folds are the weak spot: the towel's second
 # diagonal fold ends as a 5 cm tent over 4 layers, and folding a stack drags the layer beneath.
 SILHOUETTE_IOU = {"corner": 0.8, "triangle": 0.8, "half": 0.75, "tshirt": 0.75, "trousers": 0.65}

@@ -23,7 +23,7 @@ from typing import Any
 from policies.base import Policy, PolicyInfo, PolicyLoadError, PolicyOutput
 
 CHECKPOINT_FORMAT = "langfold-ours-1"
-#: The checkpoints that ship with the package (trained by `bench train`; README "Learned policies").
+#: The checkpoints that ship with the package (trained by `bench train`; docs/learned_policies.md).
 PACKAGED = Path(__file__).resolve().parent / "checkpoints"
 
 
