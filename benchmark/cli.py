@@ -345,8 +345,9 @@ def _collect(args: argparse.Namespace) -> int:
         counts = verify(args.out, args.families)
     except DemoFileError as error:
         raise UsageError(str(error)) from None
-    print(f"{args.out}: " + ", ".join(f"{family} {count}" for family, count in counts.items())
-          + " demonstrations, all verified")
+    print(f"demonstrations: {args.out} (" + ", ".join(f"{family} {count}" for family, count in counts.items())
+          + ", all verified; one HDF5 file per family); train on them: bench train --policy ours --data "
+          f"{args.out} --out CHECKPOINT")
     return 0
 
 
@@ -415,7 +416,13 @@ def _train(args: argparse.Namespace, command: str) -> int:
         print(f"bench train: {error}", file=sys.stderr)
         return 130
     print(json.dumps(result, indent=2, default=str))
-    print(f"checkpoint: {args.out}")
+    stem = str(args.out).rsplit(".", 1)[0]
+    if args.policy == "edge-gnn":
+        print(f"checkpoint: {args.out} (log {stem}.log.jsonl); use it: bench train --policy ours --gnn {args.out} "
+              "--out CHECKPOINT")
+    else:
+        print(f"checkpoint: {args.out} (training curve {stem}.png, log {stem}.log.jsonl); evaluate it: "
+              f"bench run --policy {args.policy} --checkpoint {args.out}")
     return 0
 
 

@@ -198,6 +198,19 @@ def build_reports(
         "",
         produced,
         "",
+        "## How to read these tables",
+        "",
+        "- `index.html` (open it in a browser) holds everything below plus every episode of every run: filter "
+        "them by policy, family, split, outcome and failure, open one to see its moves as depth images beside "
+        "the oracle's move from the same state.",
+        "- Table II is laid out as the paper's: a block per split, a row per run (policy, demonstrations, mode), "
+        "a column per family, success in percent under the headline rule; n, the episodes per cell, is in the "
+        "column head. A \"paper:\" row follows ours only where the paper has a number for that method and "
+        "demonstration count (SoftGym, its own rule: context, not like for like).",
+        "- Table II-i gives each cell's successes/episodes and Wilson 95% interval; II-b and II-c the same cells "
+        "under the paper's final-state rule and the mask-IoU rule; II-d errors and failed episodes. Table I "
+        "counts instructions, Table III capacity per action.",
+        "",
         *_runs_section(runs),
         "",
         "## Table I",

@@ -115,4 +115,7 @@ def format_results(prepared: Any, records: list[dict], summary: dict, computed: 
     lines.append(f"throughput: {rate['episodes_per_min']:.2f} episodes/min, {rate['actions_per_min']:.2f} "
                  f"actions/min, wall {rate['wall_s']:.1f} s")
     lines.append(f"summary: {summary_path}")
+    run_dir = summary_path.parent
+    lines.append(f"results: {run_dir} (episodes in {run_dir / 'results.sqlite'}); look at them: "
+                 f"bench report {run_dir} --out reports/ and open reports/index.html")
     return "\n".join(lines)
