@@ -183,19 +183,23 @@ def _split_table(runs: list[Run], split: str, title: str, successes: str, rate: 
                  hover=hover)
 
 
-def _interval_table(runs: list[Run]) -> Table:
+def _cells_by_split(runs: list[Run], cell) -> tuple[list[list[str]], set[int]]:
+    """Rows (split, method, one cell per family from `cell(row)`) for every run of every split, and the
+    row indices that start a new split."""
     rows, breaks = [], set()
     for split in EPISODE_SPLITS:
         split_runs = _runs_in_split(runs, split)
         if split_runs and rows:
             breaks.add(len(rows))
         for run in split_runs:
-            cells = [SPLIT_TITLES[split]] + _method_cells(run)[:1]
-            for family in FAMILY_IDS:
-                row = run.row(family, split)
-                cells.append(NO_VALUE if row is None else
-                             f"{row['successes']}/{row['episodes']}: {_pct(row['ci95'][0])}–{_pct(row['ci95'][1])}")
-            rows.append(cells)
+            rows.append([SPLIT_TITLES[split]] + _method_cells(run)[:1] +
+                        [NO_VALUE if (row := run.row(f, split)) is None else cell(row) for f in FAMILY_IDS])
+    return rows, breaks
+
+
+def _interval_table(runs: list[Run]) -> Table:
+    rows, breaks = _cells_by_split(
+        runs, lambda row: f"{row['successes']}/{row['episodes']}: {_pct(row['ci95'][0])}–{_pct(row['ci95'][1])}")
     return Table("Table II-i: successes / episodes and Wilson 95% intervals (%) of Table II",
                  ["Split", "Method"] + [FAMILY_TITLES[f] for f in FAMILY_IDS], rows,
                  ["Headline rule, as Table II."], breaks)
@@ -242,21 +246,11 @@ def table_two(runs: list[Run]) -> list[Table]:
 
 
 def _error_table(runs: list[Run]) -> Table:
-    rows, breaks = [], set()
-    for split in EPISODE_SPLITS:
-        split_runs = _runs_in_split(runs, split)
-        if split_runs and rows:
-            breaks.add(len(rows))
-        for run in split_runs:
-            cells = [SPLIT_TITLES[split]] + _method_cells(run)[:1]
-            for family in FAMILY_IDS:
-                row = run.row(family, split)
-                if row is None:
-                    cells.append(NO_VALUE)
-                    continue
-                error = NO_VALUE if row["mean_error_m"] is None else f"{1000.0 * row['mean_error_m']:.1f} mm"
-                cells.append(f"{error}; {row['failed_episodes']} failed")
-            rows.append(cells)
+    def cell(row: dict) -> str:
+        error = NO_VALUE if row["mean_error_m"] is None else f"{1000.0 * row['mean_error_m']:.1f} mm"
+        return f"{error}; {row['failed_episodes']} failed"
+
+    rows, breaks = _cells_by_split(runs, cell)
     return Table("Table II-d: mean final particle error and failed episodes",
                  ["Split", "Method"] + [FAMILY_TITLES[f] for f in FAMILY_IDS], rows,
                  ["Mean over episodes that reported an error (final state vs the oracle's full rollout); failed "
