@@ -132,3 +132,18 @@ def test_the_committed_baselines_cover_the_suite() -> None:
         entry, rows = read_baseline(policy, BASELINE_DIR)
         assert entry is not None, f"no baseline for {policy.label}: bench regress --update --policies '{policy.label}'"
         assert len(rows) == entry["episodes"] > 0
+
+
+@pytest.mark.parametrize("episodes, message", [
+    ((("towel", "seen", 0),), "unknown family 'towel'"),
+    ((("corner", "unseen", 0),), "unknown split 'unseen'"),
+    ((("corner", "seen", -1),), "the instance must be an integer >= 0"),
+    ((("corner", "seen", 0), ("corner", "seen", 0)), "names an episode twice"),
+    ((), "the episode selection is empty"),
+])
+def test_a_bad_episode_selection_is_a_clear_error(episodes, message: str, tmp_path: Path) -> None:
+    from benchmark.run.options import RunError, RunOptions
+    from benchmark.run.runner import prepare
+
+    with pytest.raises(RunError, match=message):
+        prepare(RunOptions(policy="oracle", episodes=episodes, runs_root=str(tmp_path)))
