@@ -164,7 +164,7 @@ def browser_episodes(runs: Iterable[Any], out_dir: Path, images: str = "all",
     from tasks.scene import SceneConfig
 
     table_m = SceneConfig().camera_height_m
-    store = PictureStore(out_dir)
+    store = PictureStore(out_dir) if images != "none" else None
     work = []
     for run in runs:
         config = _run_config(run.path)
@@ -181,6 +181,8 @@ def browser_episodes(runs: Iterable[Any], out_dir: Path, images: str = "all",
         entries.append(entry)
         if progress is not None:
             progress(done, len(work))
+    if store is None:
+        return entries, 0
     store.save()
     return entries, store.weight_bytes()
 

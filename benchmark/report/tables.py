@@ -143,44 +143,51 @@ def _method_cells(run: Run) -> list[str]:
     return [f"{_policy_text(run)} [{run.run_id}]", demos_text(run.demos), run.summary["mode"]]
 
 
-def _family_header(runs: list[Run], split: str) -> tuple[list[str], dict[str, bool]]:
-    """Family columns with n in the head where every run has the same n there (else n goes in the cells)."""
-    header, uniform = [], {}
-    for family in FAMILY_IDS:
-        ns = {row["episodes"] for run in runs if (row := run.row(family, split)) is not None}
-        uniform[family] = len(ns) == 1
-        header.append(f"{FAMILY_TITLES[family]} (n={ns.pop()})" if len(ns) == 1 else FAMILY_TITLES[family])
-    return header, uniform
+def _episode_counts(runs: list[Run], split: str) -> tuple[str, dict[str, int]]:
+    """Where a block prints n: "head" (one n everywhere: in the column heads), "row" (one n per run: a
+    column of its own) or "cell"; and the n of each family column when it is "head"."""
+    per_run = [{row["episodes"] for f in FAMILY_IDS if (row := run.row(f, split)) is not None} for run in runs]
+    every = set().union(*per_run) if per_run else set()
+    if len(every) == 1:
+        n = every.pop()
+        return "head", {f: n for f in FAMILY_IDS}
+    return ("row" if all(len(ns) == 1 for ns in per_run) else "cell"), {}
 
 
 def _split_table(runs: list[Run], split: str, title: str, successes: str, rate: str, ci: str,
                  with_paper: bool) -> Table:
     """One split as the paper prints it: a row per run (policy, demos, mode), a column per family, success
     in percent; the interval of each cell rides along as its hover text (HTML) and in Table II-i; with
-    `with_paper`, the paper's row for the same method and demos follows ours where the paper has one."""
+    `with_paper`, the paper's row for the same method and demos follows ours (once) where it has one."""
     split_runs = _runs_in_split(runs, split)
-    families, uniform = _family_header(split_runs, split)
-    rows, hover = [], []
+    where, head_n = _episode_counts(split_runs, split)
+    header = ["Method", "Demos", "Mode"] + (["n"] if where == "row" else [])
+    header += [f"{FAMILY_TITLES[f]} (n={head_n[f]})" if where == "head" else FAMILY_TITLES[f] for f in FAMILY_IDS]
+    rows, hover, quoted = [], [], set()
     for run in split_runs:
-        cells, tips = _method_cells(run), ["", "", ""]
+        cells = _method_cells(run)
+        if where == "row":
+            cells.append(str(next(r["episodes"] for f in FAMILY_IDS if (r := run.row(f, split)) is not None)))
+        tips = [""] * len(cells)
         for family in FAMILY_IDS:
             row = run.row(family, split)
             if row is None:
                 cells.append(NO_VALUE)
                 tips.append("")
                 continue
-            n = "" if uniform[family] else f" (n={row['episodes']})"
+            n = f" (n={row['episodes']})" if where == "cell" else ""
             cells.append(f"{_pct(row[rate])}{n}")
             tips.append(f"{row[successes]}/{row['episodes']}, Wilson 95% CI {_pct(row[ci][0])}–{_pct(row[ci][1])}")
         rows.append(cells)
         hover.append(tips)
         paper = [paper_success(run.policy, run.demos, split, f) for f in FAMILY_IDS]
-        if with_paper and any(p is not None for p in paper):
+        if with_paper and any(p is not None for p in paper) and (run.policy, run.demos) not in quoted:
+            quoted.add((run.policy, run.demos))
             rows.append([f"paper: {POLICY_TO_PAPER_METHOD[run.policy]}", demos_text(run.demos), "SoftGym"]
+                        + ([NO_VALUE] if where == "row" else [])
                         + [NO_VALUE if p is None else f"{p:.1f}" for p in paper])
             hover.append([""] * len(rows[-1]))
-    return Table(f"{title} ({SPLIT_TITLES[split]}), %", ["Method", "Demos", "Mode"] + families, rows,
-                 hover=hover)
+    return Table(f"{title} ({SPLIT_TITLES[split]}), %", header, rows, hover=hover)
 
 
 def _cells_by_split(runs: list[Run], cell) -> tuple[list[list[str]], set[int]]:
