@@ -282,6 +282,7 @@ def _capacity(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace, command: str) -> int:
     from pathlib import Path
 
+    from benchmark.episodes import browser_episodes
     from benchmark.report.build import build_reports
     from benchmark.report.summary import SummaryError
 
@@ -294,8 +295,8 @@ def _report(args: argparse.Namespace, command: str) -> int:
             print(f"\rbench report: episodes for index.html {done}/{total}", end=end, file=sys.stderr, flush=True)
 
     try:
-        written = build_reports([Path(d) for d in args.run_dirs], out, command, images=args.images,
-                                progress=progress)
+        written = build_reports([Path(d) for d in args.run_dirs], out, command,
+                                episodes=lambda runs, folder: browser_episodes(runs, folder, args.images, progress))
     except (SummaryError, FileNotFoundError) as error:
         raise UsageError(str(error)) from None
     except OSError as error:   # e.g. an output file that cannot be written

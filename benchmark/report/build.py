@@ -122,8 +122,7 @@ def build_reports(
     command: str,
     *,
     instruction_counts: InstructionCounts | None = None,
-    images: str = "all",
-    progress=None,
+    episodes=None,
 ) -> list[Path]:
     """Write Tables I-III (Markdown + LaTeX), figures and README.md into ``out_dir``.
 
@@ -133,8 +132,9 @@ def build_reports(
     ``family -> split -> int`` or a callable returning one) supplies Table I; by default the
     counts come from ``tasks.instructions.instruction_set``.
 
-    ``images`` ("all", "failed", "none") says which episodes of the browser in index.html get their
-    pictures (replayed once, then reused); ``progress(done, total)`` is told as episodes are prepared.
+    ``episodes(runs, out_dir) -> (entries, bytes of pictures)`` fills index.html's episode browser; the
+    report itself reads only summaries, so the caller that may read run stores passes it
+    (`bench report` passes benchmark.episodes.browser_episodes); without it the page has no episodes.
 
     Returns the written paths (tables, figures, README.md, then index.html).
     """
@@ -240,15 +240,14 @@ def build_reports(
         "",
     ]
     write("README.md", "\n".join(readme))
-    written.append(_write_html(runs, out_dir, command, table_sets, written, images, progress))
+    written.append(_write_html(runs, out_dir, command, table_sets, written, episodes))
     return written
 
 
-def _write_html(runs: list[Run], out_dir: Path, command: str, table_sets: dict, written: list[Path], images: str,
-                progress) -> Path:
+def _write_html(runs: list[Run], out_dir: Path, command: str, table_sets: dict, written: list[Path],
+                episodes) -> Path:
     import json
 
-    from benchmark.report.episodes import browser_episodes
     from benchmark.report.html import write_index
     from benchmark.report.render import Table
 
@@ -257,5 +256,5 @@ def _write_html(runs: list[Run], out_dir: Path, command: str, table_sets: dict, 
     if validity.is_file():   # written by `bench validate` into the same folder
         sections.append(("Validity", [Table.from_dict(t) for t in json.loads(validity.read_text())["tables"]]))
     figures = [p.name for p in written if p.suffix == ".png" and p.parent == out_dir]
-    episodes, weight = browser_episodes(runs, out_dir, images, progress)
-    return write_index(out_dir, command, sections, figures, episodes, weight)
+    entries, weight = episodes(runs, out_dir) if episodes is not None else ([], 0)
+    return write_index(out_dir, command, sections, figures, entries, weight)
