@@ -1,9 +1,10 @@
-"""`bench report`: paper-style tables, figures and a README from benchmark run folders.
+"""`bench report`: paper-style tables, figures, a README and index.html from benchmark run folders.
 
 ``bench report RUN_DIR... --out reports/`` loads each run's ``summary.json`` (schema and loading:
 benchmark.report.summary) and calls :func:`build_reports`, which writes Tables I-III (benchmark.report.tables,
 rendered by benchmark.report.render) as Markdown and LaTeX, the figures (benchmark.report.figures) and a
-README.md that says which command and which run folder produced every number. Numbers in the
+README.md that says which command and which run folder produced every number, and index.html
+(benchmark.report.html: the same tables, the figures, and the episode browser its caller fills). Numbers in the
 tables come only from those summaries, or from benchmark.report.paper, which quotes the paper and is
 always labelled "paper".
 """
