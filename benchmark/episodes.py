@@ -16,28 +16,16 @@ import hashlib
 import io
 import json
 import shutil
-import sqlite3
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from benchmark.run.store import STORE_FILENAME, _from_blob
+from benchmark.run.store import read_finished, read_run_config
 
 IMAGES = "episodes"              # the folder beside index.html
 DEPTH_RANGE_M = 0.05             # the depth pictures span the table and the 5 cm above it
-
-
-def stored_episodes(run_dir: Path) -> list[tuple[dict, np.ndarray]]:
-    """(record, final particles) of every finished episode of a run folder, read-only, in key order."""
-    path = Path(run_dir) / STORE_FILENAME
-    if not path.is_file():
-        return []
-    with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as db:
-        rows = db.execute("SELECT record_json, particles, particles_shape FROM episodes "
-                          "ORDER BY family, split, instance, seed").fetchall()
-    return [(json.loads(text), _from_blob(blob, shape)) for text, blob, shape in rows]
 
 
 def episode_entry(run_id: str, label: str, record: dict) -> dict[str, Any]:
@@ -167,10 +155,10 @@ def browser_episodes(runs: Iterable[Any], out_dir: Path, images: str = "all",
     store = PictureStore(out_dir) if images != "none" else None
     work = []
     for run in runs:
-        config = _run_config(run.path)
+        config = read_run_config(run.path)
         instructions = (config.get("instructions") or {}).get("path")
         custom = load_instruction_file(instructions) if instructions and Path(instructions).is_file() else None
-        for record, final in stored_episodes(run.path):
+        for record, final in read_finished(run.path, particles=True):
             work.append((run, config.get("_hash", run.path.name), record, final, custom))
     entries = []
     for done, (run, run_key, record, final, custom) in enumerate(work, start=1):
@@ -185,12 +173,3 @@ def browser_episodes(runs: Iterable[Any], out_dir: Path, images: str = "all",
         return entries, 0
     store.save()
     return entries, store.weight_bytes()
-
-
-def _run_config(run_dir: Path) -> dict:
-    path = Path(run_dir) / STORE_FILENAME
-    if not path.is_file():
-        return {}
-    with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as db:
-        row = db.execute("SELECT config_json, config_hash FROM run WHERE id = 1").fetchone()
-    return {} if row is None else {**json.loads(row[0]), "_hash": row[1]}

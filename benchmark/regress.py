@@ -27,7 +27,7 @@ from typing import TextIO
 from benchmark.run.options import RunError, RunOptions
 from benchmark.run.provenance import file_entry, package_versions
 from benchmark.run.runner import run
-from benchmark.run.store import STORE_FILENAME
+from benchmark.run.store import read_finished
 from benchmark.validate import PROBES
 
 BASELINE_DIR = Path(__file__).resolve().parent.parent / "reports" / "regression"
@@ -79,7 +79,12 @@ class SuitePolicy:
 
 def suite_policies() -> list[SuitePolicy]:
     """The oracle, every probe of `bench validate`, and every registered policy with a packaged checkpoint."""
-    from policies.registry import PolicyLoadError, available, packaged_checkpoint, resolve
+    from policies.registry import (
+        PolicyLoadError,
+        available,
+        packaged_checkpoint,
+        resolve,
+    )
 
     out = [SuitePolicy("oracle")] + [SuitePolicy(p.policy, p.options) for p in PROBES]
     for name in available():
@@ -106,18 +111,11 @@ def select(policies: list[SuitePolicy], wanted: tuple[str, ...] | None) -> list[
 # -- running ---------------------------------------------------------------------------------------------
 def _row(case: str, record: dict) -> dict[str, str]:
     moves = [m.get("moved_error_m") for m in record["move_scores"]]
-    mm = lambda x: "" if x is None else f"{1000.0 * x:.4f}"   # noqa: E731
+    mm = lambda x: "" if x is None else f"{1000.0 * x:.4f}"
     return {"case": case, "family": record["family"], "split": record["split"], "instance": str(record["instance"]),
             "success": str(int(record["success"])), "paper_success": str(int(record["paper_success"])),
             "final_error_mm": mm(record["final_error_m"]), "move_errors_mm": " ".join(mm(x) for x in moves),
             "failure": record["failure_category"] or ""}
-
-
-def _records(run_dir: Path) -> list[dict]:
-    import sqlite3
-
-    with sqlite3.connect(f"file:{run_dir / STORE_FILENAME}?mode=ro", uri=True) as db:
-        return [json.loads(text) for (text,) in db.execute("SELECT record_json FROM episodes")]
 
 
 def run_suite(policy: SuitePolicy, runs_root: str, workers: int | None, record: bool = False,
@@ -132,7 +130,7 @@ def run_suite(policy: SuitePolicy, runs_root: str, workers: int | None, record: 
                              record=1000 if record else 0, command=command,
                              reference_cache=str(Path(runs_root) / "references.sqlite"))
         result = run(options, stdout=io.StringIO())
-        rows += [_row(case.name, r) for r in _records(result.run_dir)]
+        rows += [_row(case.name, record) for record, _ in read_finished(result.run_dir)]
     return sorted(rows, key=_key)
 
 

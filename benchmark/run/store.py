@@ -173,6 +173,28 @@ class Reference:
     failure: str | None        # why the oracle's rollout stopped early, if it did
 
 
+def read_finished(run_dir: str | Path, particles: bool = False) -> list[tuple[dict, np.ndarray | None]]:
+    """(record, final particles or None) of every finished episode of a run folder, read-only (no claim,
+    no config check: for readers such as `bench regress` and the report's episode browser), in key order."""
+    path = Path(run_dir) / STORE_FILENAME
+    if not path.is_file():
+        return []
+    columns = "record_json, particles, particles_shape" if particles else "record_json, NULL, NULL"
+    with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as db:
+        rows = db.execute(f"SELECT {columns} FROM episodes ORDER BY family, split, instance, seed").fetchall()
+    return [(json.loads(text), None if blob is None else _from_blob(blob, shape)) for text, blob, shape in rows]
+
+
+def read_run_config(run_dir: str | Path) -> dict:
+    """A run folder's stored configuration plus its hash under "_hash" ({} when there is no store)."""
+    path = Path(run_dir) / STORE_FILENAME
+    if not path.is_file():
+        return {}
+    with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as db:
+        row = db.execute("SELECT config_json, config_hash FROM run WHERE id = 1").fetchone()
+    return {} if row is None else {**json.loads(row[0]), "_hash": row[1]}
+
+
 class Store:
     """Results of one run folder. Within one `bench run` only the parent process writes to it; several
     `bench run` processes may share it, each computing the episodes it claims."""
