@@ -49,7 +49,7 @@ def browser():
 def test_the_report_page_works_in_chromium(report: Path, browser, tmp_path: Path) -> None:
     from PIL import Image
     from selenium.webdriver.common.by import By
-    from selenium.webdriver.support.ui import Select
+    from selenium.webdriver.support.ui import Select, WebDriverWait
 
     browser.get((report / "index.html").as_uri())
     errors = [entry for entry in browser.get_log("browser") if entry["level"] == "SEVERE"]
@@ -76,8 +76,9 @@ def test_the_report_page_works_in_chromium(report: Path, browser, tmp_path: Path
     # Open the first episode: its pictures load (and the recorded GIF of the first episode).
     episode = browser.find_elements(By.CSS_SELECTOR, "details.episode")[0]
     episode.find_element(By.TAG_NAME, "summary").click()
+    # The page draws an episode's moves on its (asynchronous) toggle event: wait for them.
+    WebDriverWait(browser, 10).until(lambda _: len(episode.find_elements(By.TAG_NAME, "img")) >= 3)
     images = episode.find_elements(By.TAG_NAME, "img")
-    assert len(images) >= 3
     for image in images:
         browser.execute_script("arguments[0].scrollIntoView();", image)
     browser.execute_script("return Promise.all([...document.images].filter(i => !i.complete)"
