@@ -147,6 +147,9 @@ def _parser() -> argparse.ArgumentParser:
     trainer.add_argument("--no-paraphrase", dest="paraphrase", action="store_false",
                          help="train on each demonstration's own instruction only (default: augmented views also "
                               "read other seen phrasings of the same sub-task)")
+    trainer.add_argument("--rotation", default="pose-range", choices=("pose-range", "small"),
+                         help="rotation augmentation: pose-range (default: each view turns the cloth to another "
+                              "pose of its family's range) or small (the same turns of up to 10 degrees for all)")
     trainer.add_argument("--quiet", action="store_true", help="no progress bar")
 
     predict = commands.add_parser("predict", help="one action of a policy for a depth image from a top-down camera, "
@@ -409,7 +412,7 @@ def _train(args: argparse.Namespace, command: str) -> int:
                                 text_encoder=args.text_encoder, text_weights=args.text_weights,
                                 batch_size=args.batch_size, lr=args.lr, seed=args.seed, threads=args.threads,
                                 demos=args.demos, holdout_every=args.holdout_every, paraphrase=args.paraphrase,
-                                quiet=args.quiet,
+                                rotation=args.rotation, quiet=args.quiet,
                                 command=command)
     except (DemoFileError, FileNotFoundError, ValueError) as error:
         raise UsageError(str(error)) from None

@@ -20,7 +20,7 @@ from policies.learned.ours.configuration import OursConfig
 from policies.learned.ours.modeling import OursModel, read_checkpoint
 from policies.shared.blocks import choose_points, point_loss
 from training.demos import DemoFileError, collect, demo_path, read_demonstrations, verify
-from training.samples import PlaneTransform, split_samples, view
+from training.samples import PlaneTransform, augmentations, split_samples, view, world_turn
 
 TINY = OursConfig(use_graph=False, dim=32, depth=1, heads=2, nodes=16)
 
@@ -84,6 +84,34 @@ def test_augmentation_moves_image_and_targets_together(demos: Path) -> None:
         nu, nv = np.rint(new).astype(int)
         assert abs(float(moved.depth[nv, nu]) - float(sample.depth[v, u])) < 0.004
     assert abs(int(moved.mask.sum()) - int(sample.mask.sum())) < 0.03 * sample.mask.sum()
+
+
+def test_a_world_turn_moves_pixels_as_turning_the_cloth_moves_them(demos: Path) -> None:
+    sample = split_samples(read_demonstrations(demo_path(demos, "half")), every=3)[0][0]
+    camera, particles = sample.camera, sample.particles
+    angle = np.radians(30.0)
+    turn = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    turned = particles.copy()
+    turned[:, :2] = (particles[:, :2] - camera.position[:2]) @ turn.T + camera.position[:2]
+    transform = world_turn(30.0, (0.0, 0.0), (camera.width - 1) / 2)
+    assert np.abs(transform.apply(camera.world_to_pixel(particles)) - camera.world_to_pixel(turned)).max() < 1e-4
+
+
+def test_pose_range_views_stay_in_the_family_s_range_and_are_seeded(demos: Path) -> None:
+    from tasks.families import get_family
+
+    train, _ = split_samples(list(read_demonstrations(demo_path(demos, "half"))), every=3)
+    views = augmentations(train, 8, seed=0)
+    low, high = get_family("half").rotation_deg
+    for sample, transforms in zip(train, views):
+        assert transforms[0].angle_rad == 0.0 and transforms[0].shift_px == (0.0, 0.0)
+        poses = [sample.rotation_deg - np.degrees(t.angle_rad) for t in transforms]
+        assert all(low <= pose <= high for pose in poses)
+        assert max(poses) - min(poses) > 40.0      # spread over the range, not a few small turns
+    assert views == augmentations(train, 8, seed=0) and views != augmentations(train, 8, seed=1)
+    assert abs(augmentations(train, 3, seed=0, rotation="small")[0][1].angle_rad) <= np.radians(10.0)
+    with pytest.raises(ValueError, match="unknown rotation augmentation 'huge'; accepted: pose-range, small"):
+        augmentations(train, 3, seed=0, rotation="huge")
 
 
 def test_paraphrases_are_seen_phrasings_of_the_same_subtask_and_seeded(demos: Path) -> None:

@@ -66,6 +66,7 @@ class Demonstration:
     """One demonstration as arrays (the layout of the module docstring), read back from its file."""
     family: str
     instance: int
+    rotation_deg: float          # the cloth's pose: a turn about the vertical, counter-clockwise seen from above
     rest_positions: np.ndarray
     triangles: np.ndarray
     keypoints: dict[str, int]
@@ -314,7 +315,8 @@ def _read_group(path: Path, family: str, name: str, group) -> Demonstration:
     if _digest(values) != group.attrs.get("sha256"):
         raise DemoFileError(f"{where}: its arrays do not match their checksum (altered or corrupt)")
     return Demonstration(
-        family=family, instance=int(group.attrs["instance"]), rest_positions=values["rest_positions"],
+        family=family, instance=int(group.attrs["instance"]), rotation_deg=float(group.attrs["rotation_deg"]),
+        rest_positions=values["rest_positions"],
         triangles=values["triangles"], keypoints=keypoints, camera=camera,
         depth_m=values["obs/depth_mm"].astype(np.float32) / 1000.0, mask=values["obs/mask"],
         particles=values["obs/particles"], instruction=tuple(values["instruction"]),

@@ -34,7 +34,7 @@ from policies.shared.blocks import point_loss
 from policies.shared.observation import image_input, lift_pixel
 from training.demos import dataset_files, dataset_hash, read_demonstrations
 from training.loop import LoopConfig, plot_log, train
-from training.samples import Sample, split_samples, transforms_for, view
+from training.samples import Sample, augmentations, split_samples, view
 
 GRASP_THRESHOLD_M = 0.02    # tasks.primitive.PrimitiveConfig: the gripper takes the nearest vertex within this
 
@@ -80,20 +80,21 @@ def paraphrases(samples: list[Sample], variants: int, seed: int) -> list[list[st
 
 
 def build_tensors(samples: list[Sample], config: OursConfig, variants: int, seed: int, encoder, gnn,
-                  after: bool = False, paraphrase: bool = False) -> Tensors:
-    """Inputs and targets of every sample under `variants` augmentations (the first: none); with
-    `paraphrase`, each augmented variant also reads another seen phrasing of its sub-task; with `after`,
-    the observations after each step instead (for the success classifier, one variant)."""
+                  after: bool = False, paraphrase: bool = False, rotation: str = "pose-range") -> Tensors:
+    """Inputs and targets of every sample under `variants` augmentations (the first: none; `rotation`:
+    training.samples.ROTATIONS); with `paraphrase`, each augmented variant also reads another seen phrasing
+    of its sub-task; with `after`, the observations after each step instead (for the success classifier,
+    one variant)."""
     from policies.shared.edge_gnn import graph_batch
 
     instructions = (paraphrases(samples, variants, seed) if paraphrase
                     else [[s.instruction] * variants for s in samples])
     index, text, text_mask = _text_table([t for texts in instructions for t in texts], encoder)
-    transforms = transforms_for(variants, seed, samples[0].depth.shape[0])
+    views = augmentations(samples, variants, seed, rotation)
     rows: dict[str, list] = {k: [] for k in ("image", "text_index", "pick_px", "place_px", "hands", "completes",
                                              "success", "node_uv", "node_valid", "graphs")}
     scale = config.image_size / samples[0].camera.width
-    for sample, texts in zip(samples, instructions):
+    for sample, texts, transforms in zip(samples, instructions, views):
         for transform, instruction in zip(transforms, texts):
             seen = view(sample, transform, after=after)
             image = image_input(seen, config.image_size)
@@ -233,7 +234,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                epochs: int = 60, variants: int = 8, text_encoder: str = "minilm", text_weights: str | None = None,
                batch_size: int = 32, lr: float = 3e-4, seed: int = 0,
                threads: int = 2, demos: int | None = None, holdout_every: int = 10, paraphrase: bool = True,
-               quiet: bool = False, command: str = "") -> dict[str, Any]:
+               rotation: str = "pose-range", quiet: bool = False, command: str = "") -> dict[str, Any]:
     """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png)."""
     from policies.shared.edge_gnn import load_edge_gnn
     from policies.shared.text import load_text_encoder
@@ -257,7 +258,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
         if gnn.config["nodes"] != config.nodes:
             raise ValueError(f"the edge GNN {gnn_path} was trained for K = {gnn.config['nodes']} nodes, the {config_name} "
                              f"configuration has K = {config.nodes}")
-    train_tensors = build_tensors(train_samples, config, variants, seed, encoder, gnn, paraphrase=paraphrase)
+    train_tensors = build_tensors(train_samples, config, variants, seed, encoder, gnn, paraphrase=paraphrase,
+                                  rotation=rotation)
     validation_tensors = build_tensors(validation_samples, config, 1, seed, encoder, gnn)
     prepared_s = time.perf_counter() - started
     model = OursModel(config, gnn)
@@ -267,6 +269,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     out_path.parent.mkdir(parents=True, exist_ok=True)
     identity = {"config": config.to_dict(), "dataset": dataset_hash(files), "variants": variants,
                 "holdout_every": holdout_every, "paraphrase": paraphrase,
+                **({} if rotation == "small" else {"rotation": rotation}),
                 "demos_per_family": per_family, "gnn": None if gnn_path is None else Path(gnn_path).name}
 
     def loss_fn(batch: torch.Tensor):
@@ -291,7 +294,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 "demos_per_family": min(per_family.values()), "demos": per_family, "dataset_hash": identity["dataset"],
                 "simulator": _simulator_of(files[0]), "text_encoder": config.text_encoder,
                 "text_encoder_name": encoder.name, "validation": metrics, "training_samples": len(train_samples),
-                "validation_samples": len(validation_samples), "variants": variants, "paraphrase": paraphrase, "loop": asdict(loop),
+                "validation_samples": len(validation_samples), "variants": variants, "paraphrase": paraphrase, "rotation": rotation, "loop": asdict(loop),
                 "seconds": round(training_s, 1), "preparation_seconds": round(prepared_s, 1), "threads": threads,
                 "cpu": platform.processor() or platform.machine(), "command": command,
                 "gnn": identity["gnn"], "torch": str(torch.__version__)}

@@ -4,10 +4,19 @@ A sample is one policy step of a demonstration: the observation before it (depth
 instruction, each hand's pick and place in pixels, whether both hands acted, whether the step completed
 its sub-task, and the observation after it (for the success classifier).
 
-Augmentation is a small rotation and shift of the image plane about its centre, applied to everything at
-once: the depth image and mask are resampled (nearest pixel, so no depth is invented across an edge), the
+Augmentation is a rotation and shift of the image plane about its centre, applied to everything at once:
+the depth image and mask are resampled (nearest pixel, so no depth is invented across an edge), the
 targets' pixels move with them, and a policy that builds a graph builds it from the augmented depth, so
 image, graph and labels always agree (the paper's public code rotated the image only).
+
+Two rotation schemes (`ROTATIONS`):
+- "pose-range" (default): each sample's views turn its cloth to other poses the family can draw
+  (tasks.families: e.g. -80..80 degrees for the half fold's rectangle), never beyond. Position words are
+  meant in the cloth's own frame, so "the left edge" of a rectangle turned 70 degrees lies near the image's
+  bottom; seeing every demonstrated state at many poses teaches that, where 100 demonstrations alone
+  show each sub-task at a few poses. Turning beyond the range would make labels contradict each other
+  (a rectangle turned 100 degrees looks like one turned -80 whose "left" is the other edge).
+- "small": the same few image turns of up to 10 degrees for every sample (the earlier checkpoints).
 """
 from __future__ import annotations
 
@@ -33,6 +42,7 @@ class Sample:
     after_depth: np.ndarray    # the observation after the step
     after_mask: np.ndarray
     instruction: str
+    rotation_deg: float        # the cloth's pose (training.demos.Demonstration)
     subtask: str               # the sub-task the instruction names (tasks.instructions)
     pick_px: np.ndarray        # (2, 2) per hand (u, v); hand 1 NaN when one-handed
     place_px: np.ndarray
@@ -48,7 +58,7 @@ def is_validation(instance: int, every: int = VALIDATION_EVERY) -> bool:
 
 def samples_of(demo: Demonstration) -> list[Sample]:
     return [Sample(demo.family, demo.instance, t, demo.camera, demo.depth_m[t], demo.mask[t], demo.depth_m[t + 1],
-                   demo.mask[t + 1], demo.instruction[t], demo.subtask[t], demo.pick_px[t], demo.place_px[t], bool(demo.two_handed[t]),
+                   demo.mask[t + 1], demo.instruction[t], demo.rotation_deg, demo.subtask[t], demo.pick_px[t], demo.place_px[t], bool(demo.two_handed[t]),
                    bool(demo.done[t]), demo.particles[t], demo.grasped_vertex[t])
             for t in demo.policy_steps()]
 
@@ -90,6 +100,12 @@ class PlaneTransform:
         return out
 
 
+def world_turn(delta_deg: float, shift_px: tuple[float, float], centre_px: float) -> PlaneTransform:
+    """The image transform of turning the scene by delta_deg about the camera's axis (counter-clockwise seen
+    from above): the image's v axis points along -y (tasks.camera), so the image turns the other way."""
+    return PlaneTransform(float(-np.radians(delta_deg)), shift_px, centre_px)
+
+
 def draw_transform(rng: np.random.Generator, size: int, max_angle_deg: float, max_shift_px: float) -> PlaneTransform:
     return PlaneTransform(float(np.radians(rng.uniform(-max_angle_deg, max_angle_deg))),
                           (float(rng.uniform(-max_shift_px, max_shift_px)), float(rng.uniform(-max_shift_px, max_shift_px))),
@@ -120,9 +136,41 @@ def view(sample: Sample, transform: PlaneTransform | None = None, after: bool = 
                 transform.apply(sample.pick_px), transform.apply(sample.place_px))
 
 
+ROTATIONS = ("pose-range", "small")
+
+
 def transforms_for(count: int, seed: int, size: int, max_angle_deg: float = 10.0,
                    max_shift_px: float = 8.0) -> Sequence[PlaneTransform]:
     """`count` transforms, the first the identity, drawn from their own seeded generator."""
     rng = np.random.Generator(np.random.PCG64(seed))
     return [PlaneTransform(0.0, (0.0, 0.0), (size - 1) / 2)] + [
         draw_transform(rng, size, max_angle_deg, max_shift_px) for _ in range(count - 1)]
+
+
+def pose_range_transforms(sample: Sample, count: int, rng: np.random.Generator, size: int,
+                          max_shift_px: float = 8.0) -> list[PlaneTransform]:
+    """`count` transforms of one sample, the first the identity; the others turn its cloth to a pose drawn
+    uniformly from the family's rotation range (so the turn is never the same for two samples)."""
+    from tasks.families import get_family
+
+    low, high = get_family(sample.family).rotation_deg
+    centre = (size - 1) / 2
+    out = [PlaneTransform(0.0, (0.0, 0.0), centre)]
+    for _ in range(count - 1):
+        pose = float(rng.uniform(low, high))
+        shift = (float(rng.uniform(-max_shift_px, max_shift_px)), float(rng.uniform(-max_shift_px, max_shift_px)))
+        out.append(world_turn(pose - sample.rotation_deg, shift, centre))
+    return out
+
+
+def augmentations(samples: Sequence[Sample], count: int, seed: int, rotation: str = "pose-range") -> list[list[PlaneTransform]]:
+    """Every sample's `count` views (the first: none) under a rotation scheme of `ROTATIONS`."""
+    if rotation not in ROTATIONS:
+        raise ValueError(f"unknown rotation augmentation {rotation!r}; accepted: {', '.join(ROTATIONS)}")
+    if not samples:
+        return []
+    size = samples[0].depth.shape[0]
+    if rotation == "small":
+        return [list(transforms_for(count, seed, size))] * len(samples)
+    rng = np.random.Generator(np.random.PCG64([seed, 11]))
+    return [pose_range_transforms(sample, count, rng, size) for sample in samples]
