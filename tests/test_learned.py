@@ -144,7 +144,7 @@ def test_the_chosen_point_is_the_best_candidate_plus_its_offset() -> None:
     assert float(good) < float(worse)
 
 
-def test_a_two_handed_loss_does_not_depend_on_the_order_of_the_hands() -> None:
+def test_a_two_handed_loss_keeps_the_oracle_s_hand_order_unless_told_either() -> None:
     from training.ours import action_loss
 
     torch.manual_seed(0)
@@ -153,9 +153,15 @@ def test_a_two_handed_loss_does_not_depend_on_the_order_of_the_hands() -> None:
     out = model(**batch)
     pick, place = torch.rand(2, 2, 2) * 224, torch.rand(2, 2, 2) * 224
     hands = torch.tensor([2, 2])
-    straight, _ = action_loss(out, pick, place, hands, TINY)
-    swapped, _ = action_loss(out, pick.flip(1), place.flip(1), hands, TINY)
+    straight, _ = action_loss(out, pick, place, hands, TINY, "either")
+    swapped, _ = action_loss(out, pick.flip(1), place.flip(1), hands, TINY, "either")
     assert torch.allclose(straight, swapped)
+    # In the oracle's order the two heads have their own targets: swapping the labels changes the loss,
+    # and "either" is the smaller of the two orders.
+    ordered, _ = action_loss(out, pick, place, hands, TINY)
+    reordered, _ = action_loss(out, pick.flip(1), place.flip(1), hands, TINY)
+    assert not torch.allclose(ordered, reordered)
+    assert straight <= torch.minimum(ordered, reordered) + 1e-6
 
 
 def _train(demos: Path, out: Path, epochs: int = 1) -> dict:

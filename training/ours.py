@@ -6,9 +6,8 @@
 2. Every training sample is seen under `variants` fixed augmentations (the first the identity), drawn
    once from the seed: the images, targets and (for `ours`) the graphs and the frozen GNN's node features
    are computed once, so an epoch costs only the Transformer.
-3. The loop (training.loop) minimises the pick and place losses (policies.shared.blocks.point_loss; for
-   a two-handed step the better of the two hand assignments, since the primitive gives each pick to the
-   nearer hand) and the two-handed BCE.
+3. The loop (training.loop) minimises the pick and place losses (policies.shared.blocks.point_loss; a
+   two-handed step's hands in the oracle's order, see action_loss) and the two-handed BCE.
 4. The classifiers (`success`, the paper's, and `completes`) are then trained on the frozen network's head
    tokens: before a sub-task's step the instruction is not done, after its last step it is.
 5. The checkpoint carries the configuration, the dataset hash, the simulator, the text encoder, the
@@ -125,9 +124,16 @@ def build_tensors(samples: list[Sample], config: OursConfig, variants: int, seed
     return Tensors(out, text, text_mask)
 
 
+HAND_ORDERS = ("oracle", "either")
+
+
 def action_loss(out: dict[str, torch.Tensor], pick_px: torch.Tensor, place_px: torch.Tensor, hands: torch.Tensor,
-                config: OursConfig) -> tuple[torch.Tensor, dict[str, float]]:
-    """Pick and place losses under the better hand assignment, plus the two-handed BCE; batch means."""
+                config: OursConfig, hand_order: str = "oracle") -> tuple[torch.Tensor, dict[str, float]]:
+    """Pick and place losses plus the two-handed BCE; batch means. A two-handed step's hands are scored
+    in the oracle's order (`hand_order="oracle"`: its sub-task's moves, named in the cloth's own frame,
+    so the order turns with the cloth) or under the better of the two assignments ("either", the earlier
+    checkpoints'). "either" lets each view settle on its own assignment: once views turn the cloth by up
+    to 160 degrees, the two heads learned a mixture and picked one corner of each edge."""
     def per_hand(pick: torch.Tensor, place: torch.Tensor) -> torch.Tensor:
         return (point_loss(out["pick_logits"].float(), out["pick_offsets"].float(), out["pick_anchors"],
                            out["pick_valid"], pick, config.pick_sigma_px, 16.0)
@@ -135,9 +141,12 @@ def action_loss(out: dict[str, torch.Tensor], pick_px: torch.Tensor, place_px: t
                              out["place_valid"], place, config.place_sigma_px, 16.0))
 
     straight = per_hand(pick_px, place_px)                       # (B, 2)
-    swapped = per_hand(pick_px.flip(1), place_px.flip(1))
     two = hands == 2
-    action = torch.where(two, torch.minimum(straight.sum(1), swapped.sum(1)), straight[:, 0])
+    if hand_order == "either":
+        swapped = per_hand(pick_px.flip(1), place_px.flip(1))
+        action = torch.where(two, torch.minimum(straight.sum(1), swapped.sum(1)), straight[:, 0])
+    else:
+        action = torch.where(two, straight.sum(1), straight[:, 0])
     two_handed = F.binary_cross_entropy_with_logits(out["two_handed"].float(), two.float())
     loss = action.mean() + two_handed
     return loss, {"action": action.mean().item(), "two_handed": two_handed.item()}
@@ -166,7 +175,7 @@ def evaluate_actions(model: OursModel, tensors: Tensors, samples: list[Sample], 
     picks = torch.cat([p[0] for p in predictions]).double().numpy()
     places = torch.cat([p[1] for p in predictions]).double().numpy()
     two_handed = torch.cat([p[2] for p in predictions]).numpy()
-    pick_mm, place_mm, vertex_hits, hands = [], [], [], 0
+    pick_mm, place_mm, vertex_hits, families = [], [], [], []
     for k, sample in enumerate(samples):
         scale = sample.camera.width / config.image_size
         mpp = _metres_per_pixel(sample, config.image_size) * 1000.0
@@ -182,13 +191,19 @@ def evaluate_actions(model: OursModel, tensors: Tensors, samples: list[Sample], 
             distance = np.linalg.norm(sample.particles - world, axis=1)
             taken = int(np.argmin(distance)) if distance.min() <= GRASP_THRESHOLD_M else -1
             vertex_hits.append(taken == int(sample.grasped_vertex[hand]))
-            hands += 1
-    pick_mm, place_mm = np.asarray(pick_mm), np.asarray(place_mm)
+            families.append(sample.family)
+    pick_mm, place_mm, vertex_hits, families = map(np.asarray, (pick_mm, place_mm, vertex_hits, families))
+    # Per family too: one family's failure (say, the half fold's side) hides in a pooled rate.
+    per_family = {family: {"pick_takes_oracle_vertex": float(np.mean(vertex_hits[families == family])),
+                           "pick_error_mm_median": float(np.median(pick_mm[families == family])),
+                           "place_error_mm_median": float(np.median(place_mm[families == family])),
+                           "hands": int(np.sum(families == family))}
+                  for family in dict.fromkeys(families.tolist())}
     return {"pick_within_1cm": float(np.mean(pick_mm <= 10.0)), "pick_takes_oracle_vertex": float(np.mean(vertex_hits)),
             "pick_error_mm_median": float(np.median(pick_mm)), "place_error_mm_median": float(np.median(place_mm)),
             "place_within_5mm": float(np.mean(place_mm <= 5.0)),
             "two_handed_accuracy": float(np.mean(two_handed == np.array([s.two_handed for s in samples]))),
-            "hands": hands}
+            "hands": len(vertex_hits), "per_family": per_family}
 
 
 def train_classifiers(model: OursModel, before: Tensors, after: Tensors, train_count: int, epochs: int = 200,
@@ -234,11 +249,13 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                epochs: int = 60, variants: int = 8, text_encoder: str = "minilm", text_weights: str | None = None,
                batch_size: int = 32, lr: float = 3e-4, seed: int = 0,
                threads: int = 2, demos: int | None = None, holdout_every: int = 10, paraphrase: bool = True,
-               rotation: str = "pose-range", quiet: bool = False, command: str = "") -> dict[str, Any]:
+               rotation: str = "pose-range", hand_order: str = "oracle", quiet: bool = False, command: str = "") -> dict[str, Any]:
     """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png)."""
     from policies.shared.edge_gnn import load_edge_gnn
     from policies.shared.text import load_text_encoder
 
+    if hand_order not in HAND_ORDERS:
+        raise ValueError(f"unknown hand order {hand_order!r}; accepted: {', '.join(HAND_ORDERS)}")
     torch.set_num_threads(threads)
     torch.manual_seed(seed)   # parameter initialisation; the loop seeds its own generators
     started = time.perf_counter()
@@ -270,12 +287,13 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     identity = {"config": config.to_dict(), "dataset": dataset_hash(files), "variants": variants,
                 "holdout_every": holdout_every, "paraphrase": paraphrase,
                 **({} if rotation == "small" else {"rotation": rotation}),
+                **({} if hand_order == "either" else {"hand_order": hand_order}),
                 "demos_per_family": per_family, "gnn": None if gnn_path is None else Path(gnn_path).name}
 
     def loss_fn(batch: torch.Tensor):
         rows = train_tensors.rows
         return action_loss(model(**train_tensors.inputs(batch)), rows["pick_px"][batch], rows["place_px"][batch],
-                           rows["hands"][batch], config)
+                           rows["hands"][batch], config, hand_order)
 
     loop = LoopConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed)
     log = train(model, len(train_tensors), loss_fn,
@@ -294,7 +312,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 "demos_per_family": min(per_family.values()), "demos": per_family, "dataset_hash": identity["dataset"],
                 "simulator": _simulator_of(files[0]), "text_encoder": config.text_encoder,
                 "text_encoder_name": encoder.name, "validation": metrics, "training_samples": len(train_samples),
-                "validation_samples": len(validation_samples), "variants": variants, "paraphrase": paraphrase, "rotation": rotation, "loop": asdict(loop),
+                "validation_samples": len(validation_samples), "variants": variants, "paraphrase": paraphrase, "rotation": rotation,
+                "hand_order": hand_order, "loop": asdict(loop),
                 "seconds": round(training_s, 1), "preparation_seconds": round(prepared_s, 1), "threads": threads,
                 "cpu": platform.processor() or platform.machine(), "command": command,
                 "gnn": identity["gnn"], "torch": str(torch.__version__)}
