@@ -183,6 +183,11 @@ def test_build_reports_writes_all_files(tmp_path: Path) -> None:
     assert paper_row.startswith("| paper: Ours (full method) | 100 |")
     assert f"| {PAPER_TABLE_II['Ours (full method)']['unseen-tasks']['corner'][100]:.1f} |" in paper_row
     assert not any(line.startswith("| paper:") and "oracle" in line for line in lines)   # no paper oracle
+    # No run trained ours on 1,000 demonstrations: the table says so, and quotes the paper's number.
+    not_run = next(i for i, line in enumerate(lines) if line.startswith("| ours | 1000 |"))
+    assert lines[not_run].count("| not run") == len(FAMILIES)
+    assert lines[not_run + 1].startswith("| paper: Ours (full method) | 1000 | SoftGym |")
+    assert f"| {PAPER_TABLE_II['Ours (full method)']['unseen-tasks']['corner'][1000]:.1f} |" in lines[not_run + 1]
 
     table1 = (out / "table1.md").read_text()
     assert "| corner | 10 | 11 | 12 | 192 | 48 | 64 |" in table1

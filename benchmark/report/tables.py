@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Union
 
-from benchmark.report.paper import PAPER_TABLE_I, PAPER_TABLE_III, POLICY_TO_PAPER_METHOD, paper_success
+from benchmark.report.paper import PAPER_DEMOS, PAPER_TABLE_I, PAPER_TABLE_III, POLICY_TO_PAPER_METHOD, paper_success
 from benchmark.report.render import Table
 from benchmark.report.summary import is_int
 from tasks.names import CUSTOM_SPLIT, EPISODE_SPLITS, FAMILY_IDS, SPLITS
@@ -32,6 +32,7 @@ SPLIT_TITLES = {
 }
 
 NO_VALUE = "—"  # printed for cells with no data; never a number we did not measure
+NOT_RUN = "not run"  # a configuration the paper reports that no run here has evaluated yet
 PRIVILEGED_MARK = "†"
 
 InstructionCounts = Union[Mapping[str, Mapping[str, int]], Callable[[], Mapping[str, Mapping[str, int]]]]
@@ -187,7 +188,28 @@ def _split_table(runs: list[Run], split: str, title: str, successes: str, rate: 
                         + ([NO_VALUE] if where == "row" else [])
                         + [NO_VALUE if p is None else f"{p:.1f}" for p in paper])
             hover.append([""] * len(rows[-1]))
+    if with_paper:
+        for cells in _not_run_rows(split_runs, split, where == "row"):
+            rows.append(cells)
+            hover.append([""] * len(cells))
     return Table(f"{title} ({SPLIT_TITLES[split]}), %", header, rows, hover=hover)
+
+
+def _not_run_rows(split_runs: list[Run], split: str, n_column: bool) -> list[list[str]]:
+    """For each evaluated policy that the paper also trained with a demonstration count no run here used
+    (its 1,000-demonstration column, so far), a row saying so, then the paper's row: the gap is shown,
+    never filled."""
+    rows = []
+    for policy in dict.fromkeys(run.policy for run in split_runs if run.policy in POLICY_TO_PAPER_METHOD):
+        for demos in PAPER_DEMOS:
+            paper = [paper_success(policy, demos, split, f) for f in FAMILY_IDS]
+            if all(p is None for p in paper) or any(r.policy == policy and r.demos == demos for r in split_runs):
+                continue
+            rows.append([policy, demos_text(demos), NO_VALUE] + ([NO_VALUE] if n_column else [])
+                        + [NOT_RUN] * len(FAMILY_IDS))
+            rows.append([f"paper: {POLICY_TO_PAPER_METHOD[policy]}", demos_text(demos), "SoftGym"]
+                        + ([NO_VALUE] if n_column else []) + [NO_VALUE if p is None else f"{p:.1f}" for p in paper])
+    return rows
 
 
 def _cells_by_split(runs: list[Run], cell) -> tuple[list[list[str]], set[int]]:
@@ -227,6 +249,9 @@ def table_two(runs: list[Run]) -> list[Table]:
         f"{PRIVILEGED_MARK} the policy read the true simulator state (the oracle, the probe policies): "
         "a check of the benchmark, not a method.",
     ]
+    if any(run.policy in POLICY_TO_PAPER_METHOD for run in runs):
+        main_notes.append(f"\"{NOT_RUN}\": the paper trained that method with that many demonstrations per family "
+                          "and no run given to this report did (the paper's row follows it).")
     if _runs_in_split(runs, CUSTOM_SPLIT):
         main_notes.append("Custom instructions: the phrasings of an instruction file given to "
                           "`bench run --instructions FILE`; the paper has no such split.")
