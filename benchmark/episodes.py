@@ -42,9 +42,32 @@ def episode_entry(run_id: str, label: str, record: dict) -> dict[str, Any]:
             "paper_success": bool(record["paper_success"]), "failure": record["failure_category"] or "",
             "failure_reason": record["failure_reason"] or "", "final_error_mm": mm(record["final_error_m"]),
             "instructions": list(dict.fromkeys(record["instructions"])), "moves": moves,
-            "steps": [{"step": a["step"], "actor": a["actor"], "instruction": a["instruction"]}
-                      for a in record["actions"]],
+            "steps": [{"step": a["step"], "actor": a["actor"], "instruction": a["instruction"], "grasped": grasped}
+                      for a, grasped in zip(record["actions"], grasped_keypoints(record))],
             "scored": record["policy_moves_planned"] > 0}
+
+
+def grasped_keypoints(record: dict) -> list[list[dict[str, Any]]]:
+    """Per recorded step, each grasped vertex's nearest named keypoint on the flat cloth and how far it is
+    (mm): the words for what a hand took ("right_sleeve_tip, 4 mm"), so a fold of the wrong part reads as
+    such without a picture. Needs no simulation: the instance's mesh is drawn from its seed."""
+    from tasks.env import TaskSpec, draw_cloth
+
+    spec = TaskSpec(record["family"], record["instance"], record["split"], record["mode"], record["seed"],
+                    stream=record["stream"])
+    cloth, _, _ = draw_cloth(spec)
+    names = list(cloth.keypoints)
+    keypoints = cloth.vertices[[cloth.keypoints[name] for name in names]]
+    steps = []
+    for action in record["actions"]:
+        grasped = []
+        for vertex in action["grasped_vertices"]:
+            distances = np.linalg.norm(keypoints - cloth.vertices[int(vertex)], axis=1)
+            nearest = int(np.argmin(distances))
+            grasped.append({"vertex": int(vertex), "keypoint": names[nearest],
+                            "distance_mm": round(1000.0 * float(distances[nearest]), 1)})
+        steps.append(grasped)
+    return steps
 
 
 def _depth_png(depth: np.ndarray, table_m: float) -> bytes:

@@ -9,6 +9,7 @@ import sys
 from dataclasses import fields
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from benchmark.run.capacity import Capacity
@@ -277,3 +278,20 @@ def test_privileged_policies_and_the_rules_are_marked_from_the_summary(tmp_path:
     paper_rule = table[table.index("Table II-b"):table.index("Table II-c")]
     assert "| noisy-oracle sigma_mm=3† [R1] | — | arm | 100.0 |" in headline
     assert "| noisy-oracle sigma_mm=3† [R1] | — | arm | 0.0 |" in paper_rule   # headline and paper's rule differ
+
+
+def test_grasped_keypoints_names_the_part_a_hand_took() -> None:
+    """The browser's words for a grasp: the nearest named keypoint on the flat cloth, and how far it is."""
+    from benchmark.episodes import grasped_keypoints
+    from tasks.env import TaskSpec, draw_cloth
+
+    cloth, _, _ = draw_cloth(TaskSpec("tshirt", 3, "unseen-tasks"))
+    left, right = cloth.keypoints["left_sleeve_tip"], cloth.keypoints["right_sleeve_tip"]
+    neighbour = int(np.argsort(np.linalg.norm(cloth.vertices - cloth.vertices[right], axis=1))[1])
+    record = {"family": "tshirt", "instance": 3, "split": "unseen-tasks", "mode": "arm", "seed": 0,
+              "stream": "eval", "actions": [{"grasped_vertices": [left]}, {"grasped_vertices": [neighbour]},
+                                            {"grasped_vertices": []}]}
+    first, second, third = grasped_keypoints(record)
+    assert first == [{"vertex": left, "keypoint": "left_sleeve_tip", "distance_mm": 0.0}]
+    assert second[0]["keypoint"] == "right_sleeve_tip" and 0.0 < second[0]["distance_mm"] < 40.0
+    assert third == []

@@ -86,6 +86,10 @@ def test_the_report_page_works_in_chromium(report: Path, browser, tmp_path: Path
     widths = [browser.execute_script("return arguments[0].naturalWidth;", image) for image in images]
     assert all(w > 0 for w in widths), widths
     assert any(i.get_attribute("src").endswith(".gif") for i in images)
+    # Each move says, in words, which part of the cloth its hands took (the noisy oracle: the named corner).
+    texts = [t.text for t in episode.find_elements(By.CSS_SELECTOR, ".move .text")]
+    policy_moves = [t for t in texts if "(policy)" in t]
+    assert policy_moves and all("grasped nearest" in t for t in policy_moves), texts
 
     shot = tmp_path / "report.png"
     browser.save_screenshot(str(shot))

@@ -77,8 +77,10 @@ function body(e, details) {
     const text = document.createElement('div');
     text.className = 'text';
     const score = e.moves.find(m => m.step === step.step);
+    const took = (step.grasped || []).map(g => `${g.keypoint} (${g.distance_mm} mm off it)`).join(' and ');
     text.textContent = `move ${step.step + 1} (${step.actor}): ${step.instruction}` + (score ?
-      ` — ${score.success ? 'passes' : 'fails'} the move rule, error ${score.error_mm} mm against the oracle's move` : '');
+      ` — ${score.success ? 'passes' : 'fails'} the move rule, error ${score.error_mm} mm against the oracle's move` : '')
+      + (took ? `; grasped nearest ${took}` : '; grasped nothing');
     row.append(text);
     const pics = (e.pictures || [])[k];
     if (pics) {
