@@ -30,6 +30,16 @@ def _csv(text: str) -> tuple[str, ...]:
     return tuple(part.strip() for part in text.split(",") if part.strip())
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number of at least 1, got {text!r}")
+    return value
+
+
 def _key_value(text: str) -> tuple[str, str]:
     key, sep, value = text.partition("=")
     if not sep or not key.strip():
@@ -91,6 +101,9 @@ def _parser() -> argparse.ArgumentParser:
     report.add_argument("--images", default="all", choices=("all", "failed", "none"),
                         help="which episodes of index.html's browser get depth pictures, made by replaying "
                              "them once (default all; failed: only the policy's failures)")
+    report.add_argument("--images-per-cell", type=_positive_int, default=None, metavar="N",
+                        help="at most N pictured episodes per run, family and split, the first in run order "
+                             "(default: no limit), for reports over many failing episodes")
 
     validate = commands.add_parser("validate", help="run the probe policies and write the success rule's validity "
                                                     "table (reports/validity.md, .tex)")
@@ -302,7 +315,8 @@ def _report(args: argparse.Namespace, command: str) -> int:
 
     try:
         written = build_reports([Path(d) for d in args.run_dirs], out, command,
-                                episodes=lambda runs, folder: browser_episodes(runs, folder, args.images, progress))
+                                episodes=lambda runs, folder: browser_episodes(runs, folder, args.images, progress,
+                                                                               args.images_per_cell))
     except (SummaryError, FileNotFoundError) as error:
         raise UsageError(str(error)) from None
     except OSError as error:   # e.g. an output file that cannot be written

@@ -168,9 +168,13 @@ def add_pictures(entry: dict, record: dict, final: np.ndarray, run_key: str, run
 
 
 def browser_episodes(runs: Iterable[Any], out_dir: Path, images: str = "all",
-                     progress: Callable[[int, int], None] | None = None) -> tuple[list[dict], int]:
-    """Every episode of every run for the browser, with pictures for all, the failed ones, or none;
-    returns the entries and what the pictures weigh (bytes)."""
+                     progress: Callable[[int, int], None] | None = None,
+                     per_cell: int | None = None) -> tuple[list[dict], int]:
+    """Every episode of every run for the browser, with pictures for all, the failed ones, or none, and at
+    most `per_cell` pictured episodes per run, family and split (the first in run order), so that a
+    report over probes built to fail stays small; returns the entries and what the pictures weigh (bytes)."""
+    if per_cell is not None and per_cell < 1:
+        raise ValueError(f"per_cell must be at least 1 (or None for no limit), got {per_cell}")
     from tasks.instructions import load_instruction_file
     from tasks.scene import SceneConfig
 
@@ -183,10 +187,13 @@ def browser_episodes(runs: Iterable[Any], out_dir: Path, images: str = "all",
         custom = load_instruction_file(instructions) if instructions and Path(instructions).is_file() else None
         for record, final in read_finished(run.path, particles=True):
             work.append((run, config.get("_hash", run.path.name), record, final, custom))
-    entries = []
+    entries, pictured = [], {}
     for done, (run, run_key, record, final, custom) in enumerate(work, start=1):
         entry = episode_entry(run.run_id, run.label or run.policy, record)
-        if images == "all" or (images == "failed" and not entry["success"] and entry["scored"]):
+        cell = (run.run_id, record["family"], record["split"])
+        wanted = images == "all" or (images == "failed" and not entry["success"] and entry["scored"])
+        if wanted and (per_cell is None or pictured.get(cell, 0) < per_cell):
+            pictured[cell] = pictured.get(cell, 0) + 1
             add_pictures(entry, record, final, run_key, run.path, store, table_m, custom)
             store.save()   # a report stopped halfway keeps the pictures it made
         entries.append(entry)

@@ -169,6 +169,21 @@ def test_report_builds_files(oracle_run: Path, tmp_path: Path, capsys) -> None:
 
 
 @pytest.mark.slow
+def test_report_pictures_at_most_n_failed_episodes_per_cell(random_run: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "reports"
+    assert bench("report", random_run, "--out", out, "--images", "failed", "--images-per-cell", 1) == 0
+    page = (out / "index.html").read_text()
+    data = page[page.index('<script id="episode-data" type="application/json">'):]
+    entries = json.loads(data[data.index(">") + 1:data.index("</script>")])
+    cells = {(e["family"], e["split"]) for e in entries}
+    pictured = [(e["family"], e["split"]) for e in entries if e.get("pictures")]
+    assert len(entries) == 2 * len(cells) and not any(e["success"] for e in entries)   # every one failed
+    assert sorted(pictured) == sorted(cells)                                          # one pictured per cell
+    assert bench("report", random_run, "--out", out, "--images-per-cell", 0) == 2
+    assert "--images-per-cell: expected a whole number of at least 1, got '0'" in capsys.readouterr().err
+
+
+@pytest.mark.slow
 def test_custom_instructions_give_a_summary_and_a_report(tmp_path: Path) -> None:
     texts = ["Bring the upper left corner to the middle.", "Fold the top right corner onto the centre."]
     path = tmp_path / "instructions.jsonl"

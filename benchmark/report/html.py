@@ -69,7 +69,8 @@ function body(e, details) {
   const p = document.createElement('p');
   p.textContent = 'Instructions: ' + e.instructions.join(' | ') +
     (e.failure_reason ? ' — failure: ' + e.failure_reason : '') +
-    (e.replay_exact === false ? ' — the replay differs from the run by up to ' + e.replay_max_mm + ' mm' : '');
+    (e.replay_exact === false ? ' — the replay differs from the run by up to ' + e.replay_max_mm + ' mm' : '') +
+    (e.pictures ? '' : ' — no pictures of this episode here (bench report --images and --images-per-cell chose others)');
   details.append(p);
   e.steps.forEach((step, k) => {
     const row = document.createElement('div');
