@@ -163,6 +163,10 @@ def add_pictures(entry: dict, record: dict, final: np.ndarray, run_key: str, run
                             "replay_max_mm": None if final.size != replayed.size else
                             round(float(np.abs(final - replayed.reshape(final.shape)).max()) * 1000.0, 3)}
     entry.update(store.index[key])
+    if record["failure_kind"] == "simulation":
+        # The move whose simulation failed has no stored action, so the replay stops before it and its end
+        # cannot be compared with the run's final cloth (taken after the failure).
+        entry.update(replay_exact=None, replay_max_mm=None)
     gif = run_dir / "videos" / f"{record['family']}-{record['split']}-{record['instance']:03d}-seed{record['seed']}.gif"
     entry["gif"] = store.copy(gif) if gif.is_file() else None
 

@@ -70,6 +70,7 @@ function body(e, details) {
   p.textContent = 'Instructions: ' + e.instructions.join(' | ') +
     (e.failure_reason ? ' — failure: ' + e.failure_reason : '') +
     (e.replay_exact === false ? ' — the replay differs from the run by up to ' + e.replay_max_mm + ' mm' : '') +
+    (e.pictures && e.replay_exact === null ? ' — the pictures end before the move whose simulation failed (the run stores no action for it)' : '') +
     (e.pictures ? '' : ' — no pictures of this episode here (bench report --images and --images-per-cell chose others)');
   details.append(p);
   e.steps.forEach((step, k) => {
