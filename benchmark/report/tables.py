@@ -181,12 +181,10 @@ def _split_table(runs: list[Run], split: str, title: str, successes: str, rate: 
             tips.append(f"{row[successes]}/{row['episodes']}, Wilson 95% CI {_pct(row[ci][0])}–{_pct(row[ci][1])}")
         rows.append(cells)
         hover.append(tips)
-        paper = [paper_success(run.policy, run.demos, split, f) for f in FAMILY_IDS]
-        if with_paper and any(p is not None for p in paper) and (run.policy, run.demos) not in quoted:
+        paper = _paper_row(run.policy, run.demos, split, where == "row")
+        if with_paper and paper is not None and (run.policy, run.demos) not in quoted:
             quoted.add((run.policy, run.demos))
-            rows.append([f"paper: {POLICY_TO_PAPER_METHOD[run.policy]}", demos_text(run.demos), "SoftGym"]
-                        + ([NO_VALUE] if where == "row" else [])
-                        + [NO_VALUE if p is None else f"{p:.1f}" for p in paper])
+            rows.append(paper)
             hover.append([""] * len(rows[-1]))
     if with_paper:
         for cells in _not_run_rows(split_runs, split, where == "row"):
@@ -202,14 +200,22 @@ def _not_run_rows(split_runs: list[Run], split: str, n_column: bool) -> list[lis
     rows = []
     for policy in dict.fromkeys(run.policy for run in split_runs if run.policy in POLICY_TO_PAPER_METHOD):
         for demos in PAPER_DEMOS:
-            paper = [paper_success(policy, demos, split, f) for f in FAMILY_IDS]
-            if all(p is None for p in paper) or any(r.policy == policy and r.demos == demos for r in split_runs):
+            paper = _paper_row(policy, demos, split, n_column)
+            if paper is None or any(r.policy == policy and r.demos == demos for r in split_runs):
                 continue
             rows.append([policy, demos_text(demos), NO_VALUE] + ([NO_VALUE] if n_column else [])
                         + [NOT_RUN] * len(FAMILY_IDS))
-            rows.append([f"paper: {POLICY_TO_PAPER_METHOD[policy]}", demos_text(demos), "SoftGym"]
-                        + ([NO_VALUE] if n_column else []) + [NO_VALUE if p is None else f"{p:.1f}" for p in paper])
+            rows.append(paper)
     return rows
+
+
+def _paper_row(policy: str, demos: int | None, split: str, n_column: bool) -> list[str] | None:
+    """The paper's Table II row for the method `policy` maps to, trained on `demos`; None if it has none."""
+    paper = [paper_success(policy, demos, split, f) for f in FAMILY_IDS]
+    if all(p is None for p in paper):
+        return None
+    return ([f"paper: {POLICY_TO_PAPER_METHOD[policy]}", demos_text(demos), "SoftGym"] + ([NO_VALUE] if n_column else [])
+            + [NO_VALUE if p is None else f"{p:.1f}" for p in paper])
 
 
 def _cells_by_split(runs: list[Run], cell) -> tuple[list[list[str]], set[int]]:
