@@ -164,6 +164,27 @@ def test_a_two_handed_loss_keeps_the_oracle_s_hand_order_unless_told_either() ->
     assert straight <= torch.minimum(ordered, reordered) + 1e-6
 
 
+def test_the_place_is_told_its_hand_s_pick() -> None:
+    from dataclasses import replace
+
+    torch.manual_seed(0)
+    model = OursModel(replace(TINY, place_given_pick=True)).eval()
+    batch = {"image": torch.rand(1, 2, 224, 224), "text": torch.rand(1, 32, 384), "text_mask": torch.ones(1, 32, dtype=torch.bool)}
+    with torch.inference_mode():
+        own = model(**batch)
+        chosen = choose_points(own["pick_logits"], own["pick_offsets"], own["pick_anchors"], own["pick_valid"])
+        # By default the place is conditioned on the network's own pick: the same as being told it.
+        told = model(**batch, pick_px=chosen)
+        assert torch.equal(own["place_logits"], told["place_logits"])
+        # Another pick for hand 0 moves hand 0's place scores and leaves hand 1's.
+        moved = model(**batch, pick_px=chosen + torch.tensor([[[60.0, -40.0], [0.0, 0.0]]]))
+    assert not torch.allclose(moved["place_logits"][:, 0], own["place_logits"][:, 0])
+    assert torch.equal(moved["place_logits"][:, 1], own["place_logits"][:, 1])
+    assert torch.equal(moved["pick_logits"], own["pick_logits"])
+    # Checkpoints written before the option read as without it.
+    assert OursConfig.from_dict({k: v for k, v in TINY.to_dict().items() if k != "place_given_pick"}).place_given_pick is False
+
+
 def _train(demos: Path, out: Path, epochs: int = 1) -> dict:
     from training.ours import train_ours
 

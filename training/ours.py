@@ -7,7 +7,8 @@
    once from the seed: the images, targets and (for `ours`) the graphs and the frozen GNN's node features
    are computed once, so an epoch costs only the Transformer.
 3. The loop (training.loop) minimises the pick and place losses (policies.shared.blocks.point_loss; a
-   two-handed step's hands in the oracle's order, see action_loss) and the two-handed BCE.
+   two-handed step's hands in the oracle's order, see action_loss) and the two-handed BCE. A place
+   conditioned on its pick (the presets) is taught from the oracle's pick, jittered by PICK_JITTER_PX.
 4. The classifiers (`success`, the paper's, and `completes`) are then trained on the frozen network's head
    tokens: before a sub-task's step the instruction is not done, after its last step it is.
 5. The checkpoint carries the configuration, the dataset hash, the simulator, the text encoder, the
@@ -36,6 +37,9 @@ from training.loop import LoopConfig, plot_log, train
 from training.samples import Sample, augmentations, split_samples, view
 
 GRASP_THRESHOLD_M = 0.02    # tasks.primitive.PrimitiveConfig: the gripper takes the nearest vertex within this
+# A place conditioned on its pick learns from the oracle's pick, moved by this much (network pixels, per
+# row and hand, fixed for the run): a policy's own picks are ~1 px off (validation's median ~2.5 mm).
+PICK_JITTER_PX = 1.0
 
 
 class Tensors:
@@ -169,7 +173,10 @@ def evaluate_actions(model: OursModel, tensors: Tensors, samples: list[Sample], 
             index = rows[first:first + 64]
             out = model(**tensors.inputs(index))
             offsets = out["pick_offsets"] if pick_offset else torch.zeros_like(out["pick_offsets"])
-            predictions.append((choose_points(out["pick_logits"], offsets, out["pick_anchors"], out["pick_valid"]),
+            picks = choose_points(out["pick_logits"], offsets, out["pick_anchors"], out["pick_valid"])
+            if not pick_offset and config.place_given_pick:
+                out = model(**tensors.inputs(index), pick_px=picks)
+            predictions.append((picks,
                                 choose_points(out["place_logits"], out["place_offsets"], out["place_anchors"],
                                               out["place_valid"]), out["two_handed"] > 0))
     picks = torch.cat([p[0] for p in predictions]).double().numpy()
@@ -279,6 +286,9 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                                   rotation=rotation)
     validation_tensors = build_tensors(validation_samples, config, 1, seed, encoder, gnn)
     prepared_s = time.perf_counter() - started
+    if config.place_given_pick and hand_order == "either":
+        raise ValueError("--hand-order either swaps the hands after the place has been told its hand's pick; "
+                         "it needs a configuration with place_given_pick off (checkpoints before it)")
     model = OursModel(config, gnn)
     for head in (model.success, model.completes):
         head.requires_grad_(False)
@@ -290,10 +300,13 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 **({} if hand_order == "either" else {"hand_order": hand_order}),
                 "demos_per_family": per_family, "gnn": None if gnn_path is None else Path(gnn_path).name}
 
+    jitter = torch.randn(len(train_tensors), 2, 2, generator=torch.Generator().manual_seed(seed + 13)) * PICK_JITTER_PX
+
     def loss_fn(batch: torch.Tensor):
         rows = train_tensors.rows
-        return action_loss(model(**train_tensors.inputs(batch)), rows["pick_px"][batch], rows["place_px"][batch],
-                           rows["hands"][batch], config, hand_order)
+        given = {"pick_px": rows["pick_px"][batch] + jitter[batch]} if config.place_given_pick else {}
+        return action_loss(model(**train_tensors.inputs(batch), **given), rows["pick_px"][batch],
+                           rows["place_px"][batch], rows["hands"][batch], config, hand_order)
 
     loop = LoopConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed)
     log = train(model, len(train_tensors), loss_fn,

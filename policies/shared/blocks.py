@@ -5,6 +5,9 @@
 - :class:`PointHead`: where to act, over a set of candidate tokens that each stand at a known pixel
   (graph nodes, image patches): one logit per candidate and hand, plus a sub-candidate offset in pixels,
   so that the chosen point is as precise as the regression, not as coarse as the candidates;
+- :class:`RelativePointHead`: the same, with each hand's candidates also told where they lie relative to
+  a given point of that hand (the place relative to its pick, as Transporter networks and CLIPort
+  condition the place on the pick);
 - :func:`fourier_features`: continuous pixel positions as features (for tokens that are not on a grid).
 """
 from __future__ import annotations
@@ -84,6 +87,34 @@ class PointHead(nn.Module):
         batch, candidates, _ = x.shape
         offsets = self.offsets(x).view(batch, candidates, self.hands, 2).permute(0, 2, 1, 3)
         return self.logits(x).transpose(1, 2), offsets * self.offset_scale_px
+
+
+class RelativePointHead(nn.Module):
+    """A :class:`PointHead` whose hand h scores every candidate knowing the candidate's displacement from
+    the point `given_px[:, h]` (Fourier features, finest period an eighth of the image): a fold's place is a
+    relation to its pick (the opposite corner, the body beside the sleeve), which independent heads can
+    only reach through the words. Same outputs as PointHead."""
+
+    def __init__(self, dim: int, image_size: int, hands: int = 2, offset_scale_px: float = 16.0,
+                 bands: int = 5):
+        super().__init__()
+        self.hands, self.image_size, self.offset_scale_px, self.bands = hands, image_size, offset_scale_px, bands
+        self.norm = nn.LayerNorm(dim)
+        self.token = nn.Linear(dim, dim)
+        self.relative = nn.Linear(4 * bands, dim)
+        self.hand = nn.Parameter(torch.randn(hands, dim) * 0.02)
+        self.out = nn.Sequential(nn.GELU(), nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, 3))
+
+    def forward(self, tokens: torch.Tensor, anchors_px: torch.Tensor,
+                given_px: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """tokens (B, C, D), anchors_px (B, C, 2), given_px (B, hands, 2) -> logits (B, hands, C),
+        offsets (B, hands, C, 2) in pixels."""
+        displacement = anchors_px[:, None, :, :] - given_px[:, :, None, :]             # (B, hands, C, 2)
+        x = (self.token(self.norm(tokens))[:, None]
+             + self.relative(fourier_features(displacement, self.image_size, self.bands).to(tokens.dtype))
+             + self.hand[None, :, None, :])
+        y = self.out(x)
+        return y[..., 0], y[..., 1:] * self.offset_scale_px
 
 
 def choose_points(logits: torch.Tensor, offsets: torch.Tensor, anchors_px: torch.Tensor,

@@ -7,7 +7,8 @@ Tokens, in this order, each set led by a learned head token and tagged with its 
          Fourier features of the node's pixel, so graph and image tokens share one frame (the paper's
          graph tokens have no positions; ours need them to say where a node is to sub-node precision).
 A pre-LN Transformer encoder mixes them. `PointHead`s choose the pick over graph nodes (or patches) and
-the place over patches, each with a regressed offset; small MLPs over the head tokens say whether both
+the place over patches, each with a regressed offset (the place, in the presets, seeing every patch's
+displacement from its hand's pick: the pick the network chose, or in training the oracle's); small MLPs over the head tokens say whether both
 hands act (`two_handed`), whether this action completes the instruction (`completes`) and, the paper's
 success classifier, whether the observed cloth shows the instruction done (`success`).
 """
@@ -25,7 +26,7 @@ from torch import nn
 
 from policies.base import PolicyLoadError, PolicyOutput
 from policies.learned.ours.configuration import CHECKPOINT_FORMAT, OursConfig
-from policies.shared.blocks import Encoder, PointHead, choose_points, fourier_features
+from policies.shared.blocks import Encoder, PointHead, RelativePointHead, choose_points, fourier_features
 from policies.shared.graph import visible_graph
 from policies.shared.observation import image_input, lift_pixel
 from tasks.camera import CameraInfo
@@ -77,7 +78,7 @@ class OursModel(nn.Module):
             self.node_positions = nn.Linear(4 * FOURIER_BANDS, dim)
         self.encoder = Encoder(dim, config.depth, config.heads, config.mlp_ratio)
         self.pick_head = PointHead(dim)
-        self.place_head = PointHead(dim)
+        self.place_head = RelativePointHead(dim, config.image_size) if config.place_given_pick else PointHead(dim)
         heads = 3 if config.use_graph else 2
         self.two_handed = nn.Sequential(nn.LayerNorm(heads * dim), nn.Linear(heads * dim, 1))
         # The paper's success classifier (Linear, Tanh, Linear over the head tokens), and its twin for
@@ -98,7 +99,9 @@ class OursModel(nn.Module):
 
     def forward(self, image: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor,
                 node_features: torch.Tensor | None = None, node_uv: torch.Tensor | None = None,
-                node_valid: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                node_valid: torch.Tensor | None = None, pick_px: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """`pick_px` (B, hands, 2): the picks the place is conditioned on (training: the oracle's); by
+        default the network's own choice."""
         batch = image.shape[0]
         heads = self.head_tokens.expand(batch, -1, -1) + self.modality.weight[None]
         parts = [heads[:, :1], self.text_embed(text) + self.text_positions + self.modality.weight[0],
@@ -119,13 +122,18 @@ class OursModel(nn.Module):
         patch_tokens = tokens[:, text_end + 1:image_end]
         anchors = self.anchors.expand(batch, -1, -1)
         patch_valid = torch.ones(batch, anchors.shape[1], dtype=torch.bool, device=image.device)
-        place_logits, place_offsets = self.place_head(patch_tokens)
         if self.config.use_graph:
             pick_logits, pick_offsets = self.pick_head(tokens[:, image_end + 1:])
             pick_anchors, pick_valid = node_uv, node_valid
         else:
             pick_logits, pick_offsets = self.pick_head(patch_tokens)
             pick_anchors, pick_valid = anchors, patch_valid
+        if self.config.place_given_pick:
+            if pick_px is None:
+                pick_px = choose_points(pick_logits.float(), pick_offsets.float(), pick_anchors, pick_valid).detach()
+            place_logits, place_offsets = self.place_head(patch_tokens, anchors, pick_px)
+        else:
+            place_logits, place_offsets = self.place_head(patch_tokens)
         return {"pick_logits": pick_logits, "pick_offsets": pick_offsets, "pick_anchors": pick_anchors,
                 "pick_valid": pick_valid, "place_logits": place_logits, "place_offsets": place_offsets,
                 "place_anchors": anchors, "place_valid": patch_valid, "pooled": pooled,
@@ -183,7 +191,10 @@ class Runtime:
             batch = self.inputs(observation)
             out = self.model(**batch)
             pick_offsets = out["pick_offsets"] if pick_offset else torch.zeros_like(out["pick_offsets"])
-            pick_px = choose_points(out["pick_logits"], pick_offsets, out["pick_anchors"], out["pick_valid"])[0]
+            picks = choose_points(out["pick_logits"], pick_offsets, out["pick_anchors"], out["pick_valid"])
+            if not pick_offset and self.config.place_given_pick:
+                out = self.model(**batch, pick_px=picks)     # the place of the pick actually made
+            pick_px = picks[0]
             place_px = choose_points(out["place_logits"], out["place_offsets"], out["place_anchors"],
                                      out["place_valid"])[0]
             classifiers = self.model.classifiers(out["pooled"])
