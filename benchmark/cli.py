@@ -166,6 +166,9 @@ def _parser() -> argparse.ArgumentParser:
     trainer.add_argument("--hand-order", default="oracle", choices=("oracle", "either"),
                          help="two-handed steps: score the hands in the oracle's order (default) or under the "
                               "better of the two assignments (the earlier checkpoints')")
+    trainer.add_argument("--place-given-pick", action="store_true",
+                         help="the place head also sees every patch's displacement from its hand's pick "
+                              "(off in the shipped checkpoints; docs/learned_policies.md)")
     trainer.add_argument("--quiet", action="store_true", help="no progress bar")
 
     predict = commands.add_parser("predict", help="one action of a policy for a depth image from a top-down camera, "
@@ -429,8 +432,8 @@ def _train(args: argparse.Namespace, command: str) -> int:
                                 text_encoder=args.text_encoder, text_weights=args.text_weights,
                                 batch_size=args.batch_size, lr=args.lr, seed=args.seed, threads=args.threads,
                                 demos=args.demos, holdout_every=args.holdout_every, paraphrase=args.paraphrase,
-                                rotation=args.rotation, hand_order=args.hand_order, quiet=args.quiet,
-                                command=command)
+                                rotation=args.rotation, hand_order=args.hand_order,
+                                place_given_pick=args.place_given_pick, quiet=args.quiet, command=command)
     except (DemoFileError, FileNotFoundError, ValueError) as error:
         raise UsageError(str(error)) from None
     except TrainingInterrupted as error:

@@ -186,10 +186,12 @@ def test_the_place_is_told_its_hand_s_pick() -> None:
 
 
 def _train(demos: Path, out: Path, epochs: int = 1) -> dict:
+    """A tiny training with the place told its pick (the packaged checkpoints, in tests/test_golden.py, cover
+    the place without it)."""
     from training.ours import train_ours
 
     return train_ours(str(demos), str(out), use_graph=False, config_name="cpu", epochs=epochs, variants=1,
-                      batch_size=8, threads=1, holdout_every=3, quiet=True)
+                      batch_size=8, threads=1, holdout_every=3, place_given_pick=True, quiet=True)
 
 
 @pytest.fixture(scope="session")
@@ -331,5 +333,8 @@ def test_bench_train_and_collect_refuse_bad_input_with_what_is_accepted(demos: P
     assert main(["train", "--policy", "ours-nograph", "--data", str(tmp_path / "nothing"), "--out",
                  str(tmp_path / "x.pt")]) == 2
     assert "no demonstration files" in capsys.readouterr().err
+    assert main(["train", "--policy", "ours-nograph", "--data", str(demos), "--out", str(tmp_path / "x.pt"),
+                 "--holdout-every", "3", "--place-given-pick", "--hand-order", "either", "--quiet"]) == 2
+    assert "--hand-order either swaps the hands" in capsys.readouterr().err
     assert main(["collect", "--demos", "0", "--out", str(tmp_path)]) == 2
     assert "--demos must be >= 1" in capsys.readouterr().err

@@ -8,7 +8,7 @@
    are computed once, so an epoch costs only the Transformer.
 3. The loop (training.loop) minimises the pick and place losses (policies.shared.blocks.point_loss; a
    two-handed step's hands in the oracle's order, see action_loss) and the two-handed BCE. A place
-   conditioned on its pick (the presets) is taught from the oracle's pick, jittered by PICK_JITTER_PX.
+   conditioned on its pick (`place_given_pick`) is taught from the oracle's pick, jittered by PICK_JITTER_PX.
 4. The classifiers (`success`, the paper's, and `completes`) are then trained on the frozen network's head
    tokens: before a sub-task's step the instruction is not done, after its last step it is.
 5. The checkpoint carries the configuration, the dataset hash, the simulator, the text encoder, the
@@ -256,19 +256,23 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                epochs: int = 60, variants: int = 8, text_encoder: str = "minilm", text_weights: str | None = None,
                batch_size: int = 32, lr: float = 3e-4, seed: int = 0,
                threads: int = 2, demos: int | None = None, holdout_every: int = 10, paraphrase: bool = True,
-               rotation: str = "pose-range", hand_order: str = "oracle", quiet: bool = False, command: str = "") -> dict[str, Any]:
+               rotation: str = "pose-range", hand_order: str = "oracle", place_given_pick: bool = False,
+               quiet: bool = False, command: str = "") -> dict[str, Any]:
     """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png)."""
     from policies.shared.edge_gnn import load_edge_gnn
     from policies.shared.text import load_text_encoder
 
     if hand_order not in HAND_ORDERS:
         raise ValueError(f"unknown hand order {hand_order!r}; accepted: {', '.join(HAND_ORDERS)}")
+    if place_given_pick and hand_order == "either":
+        raise ValueError("--hand-order either swaps the hands after the place has been told its hand's pick; "
+                         "use --hand-order oracle with --place-given-pick")
     torch.set_num_threads(threads)
     torch.manual_seed(seed)   # parameter initialisation; the loop seeds its own generators
     started = time.perf_counter()
     encoder = load_text_encoder(text_encoder, text_weights)
     config = replace(preset(config_name, use_graph), text_encoder=text_encoder, text_width=encoder.width,
-                     text_tokens=encoder.max_tokens)
+                     text_tokens=encoder.max_tokens, place_given_pick=place_given_pick)
     files = dataset_files(data)
     demonstrations = [d for path in files for d in read_demonstrations(path, demos)]
     per_family = {f: sum(d.family == f for d in demonstrations) for f in dict.fromkeys(d.family for d in demonstrations)}
@@ -286,9 +290,6 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                                   rotation=rotation)
     validation_tensors = build_tensors(validation_samples, config, 1, seed, encoder, gnn)
     prepared_s = time.perf_counter() - started
-    if config.place_given_pick and hand_order == "either":
-        raise ValueError("--hand-order either swaps the hands after the place has been told its hand's pick; "
-                         "it needs a configuration with place_given_pick off (checkpoints before it)")
     model = OursModel(config, gnn)
     for head in (model.success, model.completes):
         head.requires_grad_(False)

@@ -43,8 +43,9 @@ class OursConfig:
     gnn_width: int = 128
     pick_sigma_px: float = 6.0    # the soft target's width over candidates
     place_sigma_px: float = 8.0
-    # The place head sees each candidate's displacement from its hand's pick (blocks.RelativePointHead);
-    # False in checkpoints written before it existed, True in both presets.
+    # The place head sees each candidate's displacement from its hand's pick (blocks.RelativePointHead;
+    # `bench train --place-given-pick`). Off in the presets and the shipped checkpoints, which it has not
+    # yet beaten (docs/learned_policies.md); a checkpoint without the key reads as off.
     place_given_pick: bool = False
 
     @classmethod
@@ -62,8 +63,8 @@ class OursConfig:
 #: `cpu`: trains here (2 cores) in about an hour on 100 demonstrations per family; `paper`: the paper's
 #: sizes (dim 512, depth 8, 16 heads, K = 200), for Table III and a workstation with a GPU.
 PRESETS: dict[str, OursConfig] = {
-    "cpu": OursConfig(place_given_pick=True),
-    "paper": OursConfig(dim=512, depth=8, heads=16, nodes=200, place_given_pick=True),
+    "cpu": OursConfig(),
+    "paper": OursConfig(dim=512, depth=8, heads=16, nodes=200),
 }
 
 
