@@ -178,6 +178,11 @@ def test_the_place_is_told_its_hand_s_pick() -> None:
         assert torch.equal(own["place_logits"], told["place_logits"])
         # Another pick for hand 0 moves hand 0's place scores and leaves hand 1's.
         moved = model(**batch, pick_px=chosen + torch.tensor([[[60.0, -40.0], [0.0, 0.0]]]))
+        # Without offsets (the paper's action space) the place is scored again for the pick actually made.
+        node_picks, node_places = model.choose(own, pick_offset=False)
+        again = model(**batch, pick_px=node_picks)
+        assert torch.equal(node_places, choose_points(again["place_logits"], again["place_offsets"],
+                                                      again["place_anchors"], again["place_valid"]))
     assert not torch.allclose(moved["place_logits"][:, 0], own["place_logits"][:, 0])
     assert torch.equal(moved["place_logits"][:, 1], own["place_logits"][:, 1])
     assert torch.equal(moved["pick_logits"], own["pick_logits"])

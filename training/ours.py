@@ -28,7 +28,7 @@ import torch
 from torch.nn import functional as F
 
 from policies.learned.ours.configuration import OursConfig, preset
-from policies.learned.ours.modeling import (OursModel, choose_points, graph_arrays, image_channels, round_to_half,
+from policies.learned.ours.modeling import (OursModel, graph_arrays, image_channels, round_to_half,
                                             save_checkpoint)
 from policies.shared.blocks import point_loss
 from policies.shared.observation import image_input, lift_pixel
@@ -172,13 +172,7 @@ def evaluate_actions(model: OursModel, tensors: Tensors, samples: list[Sample], 
         for first in range(0, len(rows), 64):
             index = rows[first:first + 64]
             out = model(**tensors.inputs(index))
-            offsets = out["pick_offsets"] if pick_offset else torch.zeros_like(out["pick_offsets"])
-            picks = choose_points(out["pick_logits"], offsets, out["pick_anchors"], out["pick_valid"])
-            if not pick_offset and config.place_given_pick:
-                out = model(**tensors.inputs(index), pick_px=picks)
-            predictions.append((picks,
-                                choose_points(out["place_logits"], out["place_offsets"], out["place_anchors"],
-                                              out["place_valid"]), out["two_handed"] > 0))
+            predictions.append((*model.choose(out, pick_offset), out["two_handed"] > 0))
     picks = torch.cat([p[0] for p in predictions]).double().numpy()
     places = torch.cat([p[1] for p in predictions]).double().numpy()
     two_handed = torch.cat([p[2] for p in predictions]).numpy()
@@ -301,7 +295,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 **({} if hand_order == "either" else {"hand_order": hand_order}),
                 "demos_per_family": per_family, "gnn": None if gnn_path is None else Path(gnn_path).name}
 
-    jitter = torch.randn(len(train_tensors), 2, 2, generator=torch.Generator().manual_seed(seed + 13)) * PICK_JITTER_PX
+    if config.place_given_pick:
+        jitter = torch.randn(len(train_tensors), 2, 2, generator=torch.Generator().manual_seed(seed + 13)) * PICK_JITTER_PX
 
     def loss_fn(batch: torch.Tensor):
         rows = train_tensors.rows

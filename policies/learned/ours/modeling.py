@@ -137,8 +137,19 @@ class OursModel(nn.Module):
             place_logits, place_offsets = self.place_head(patch_tokens)
         return {"pick_logits": pick_logits, "pick_offsets": pick_offsets, "pick_anchors": pick_anchors,
                 "pick_valid": pick_valid, "place_logits": place_logits, "place_offsets": place_offsets,
-                "place_anchors": anchors, "place_valid": patch_valid, "pooled": pooled,
+                "place_anchors": anchors, "place_valid": patch_valid, "pooled": pooled, "patch_tokens": patch_tokens,
                 "two_handed": self.two_handed(pooled).squeeze(-1)}
+
+    def choose(self, out: dict[str, torch.Tensor], pick_offset: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each hand's pick and place pixels (B, hands, 2) from `forward`'s output; without `pick_offset` the
+        pick is its candidate's own pixel (the paper's action space), and a place told its pick is scored
+        again for that pick (the place head only, on the same tokens)."""
+        offsets = out["pick_offsets"] if pick_offset else torch.zeros_like(out["pick_offsets"])
+        picks = choose_points(out["pick_logits"], offsets, out["pick_anchors"], out["pick_valid"])
+        place_logits, place_offsets = out["place_logits"], out["place_offsets"]
+        if not pick_offset and self.config.place_given_pick:
+            place_logits, place_offsets = self.place_head(out["patch_tokens"], out["place_anchors"], picks)
+        return picks, choose_points(place_logits, place_offsets, out["place_anchors"], out["place_valid"])
 
     def classifiers(self, pooled: torch.Tensor) -> dict[str, torch.Tensor]:
         return {"success": self.success(pooled).squeeze(-1), "completes": self.completes(pooled).squeeze(-1)}
@@ -191,13 +202,8 @@ class Runtime:
         with torch.inference_mode():
             batch = self.inputs(observation)
             out = self.model(**batch)
-            pick_offsets = out["pick_offsets"] if pick_offset else torch.zeros_like(out["pick_offsets"])
-            picks = choose_points(out["pick_logits"], pick_offsets, out["pick_anchors"], out["pick_valid"])
-            if not pick_offset and self.config.place_given_pick:
-                out = self.model(**batch, pick_px=picks)     # the place of the pick actually made
-            pick_px = picks[0]
-            place_px = choose_points(out["place_logits"], out["place_offsets"], out["place_anchors"],
-                                     out["place_valid"])[0]
+            picks, places = self.model.choose(out, pick_offset)
+            pick_px, place_px = picks[0], places[0]
             classifiers = self.model.classifiers(out["pooled"])
         camera = observation.camera
         to_camera = camera.width / self.config.image_size
