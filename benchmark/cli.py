@@ -169,6 +169,9 @@ def _parser() -> argparse.ArgumentParser:
     trainer.add_argument("--place-given-pick", action="store_true",
                          help="the place head also sees every patch's displacement from its hand's pick "
                               "(off in the shipped checkpoints; docs/learned_policies.md)")
+    trainer.add_argument("--precision", default="auto", choices=("auto", "bf16", "float32"),
+                         help="auto (default): bf16 autocast where the CPU computes bf16 natively (AVX512-BF16, "
+                              "AMX), float32 elsewhere, where emulated bf16 is about 10x slower")
     trainer.add_argument("--quiet", action="store_true", help="no progress bar")
 
     predict = commands.add_parser("predict", help="one action of a policy for a depth image from a top-down camera, "
@@ -433,7 +436,8 @@ def _train(args: argparse.Namespace, command: str) -> int:
                                 batch_size=args.batch_size, lr=args.lr, seed=args.seed, threads=args.threads,
                                 demos=args.demos, holdout_every=args.holdout_every, paraphrase=args.paraphrase,
                                 rotation=args.rotation, hand_order=args.hand_order,
-                                place_given_pick=args.place_given_pick, quiet=args.quiet, command=command)
+                                place_given_pick=args.place_given_pick, precision=args.precision, quiet=args.quiet,
+                                command=command)
     except (DemoFileError, FileNotFoundError, ValueError) as error:
         raise UsageError(str(error)) from None
     except TrainingInterrupted as error:

@@ -19,7 +19,9 @@ from policies.base import PolicyLoadError
 from policies.learned.ours.configuration import OursConfig
 from policies.learned.ours.modeling import OursModel, read_checkpoint
 from policies.shared.blocks import choose_points, point_loss
+from policies.shared.hardware import native_bf16
 from training.demos import DemoFileError, collect, demo_path, read_demonstrations, verify
+from training.loop import uses_bf16
 from training.samples import PlaneTransform, augmentations, split_samples, view, world_turn
 
 TINY = OursConfig(use_graph=False, dim=32, depth=1, heads=2, nodes=16)
@@ -217,6 +219,16 @@ def test_training_is_deterministic_and_the_checkpoint_says_what_it_was_trained_o
     assert meta["simulator"].startswith("tasks.") and len(meta["dataset_hash"]) == 16
     assert {"pick_within_1cm", "place_error_mm_median", "success_accuracy"} <= set(meta["validation"])
     assert checkpoint.with_suffix(".png").is_file() and checkpoint.with_suffix(".log.jsonl").is_file()
+    assert meta["loop"]["bf16"] is uses_bf16("auto")     # float32 where this CPU would emulate bf16
+
+
+def test_precision_auto_takes_bf16_only_where_the_cpu_computes_it() -> None:
+    assert native_bf16(frozenset({"avx2", "fma", "avx512f", "avx512_bf16"}))
+    assert native_bf16(frozenset({"amx_bf16", "amx_tile"})) and native_bf16(frozenset({"asimd", "bf16"}))
+    assert not native_bf16(frozenset({"avx2", "fma", "avx512f"})) and not native_bf16(frozenset())
+    assert uses_bf16("bf16") and not uses_bf16("float32") and uses_bf16("auto") is native_bf16()
+    with pytest.raises(ValueError, match="unknown precision 'fp8'; accepted: auto, bf16, float32"):
+        uses_bf16("fp8")
 
 
 def test_an_interrupted_training_resumes_to_the_same_weights(demos: Path, checkpoint: Path, tmp_path: Path,

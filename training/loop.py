@@ -32,8 +32,21 @@ class LoopConfig:
     decay: bool = True                   # cosine decay after the warm-up; False: a constant learning rate
     grad_clip: float | None = 1.0        # None: no clipping
     seed: int = 0
-    bf16: bool = True          # bf16 autocast on CPU: 2-3x faster here (docs/reference.md §3b)
+    bf16: bool = True          # bf16 autocast; `uses_bf16` chooses it per CPU (policies/shared/hardware.py)
     validate_every: int = 5    # epochs
+
+
+#: `bench train --precision`: auto (bf16 autocast where the CPU computes bf16 natively, else float32), or either.
+PRECISIONS = ("auto", "bf16", "float32")
+
+
+def uses_bf16(precision: str) -> bool:
+    """Whether a training of `precision` (one of PRECISIONS) runs under bf16 autocast on this machine."""
+    from policies.shared.hardware import native_bf16
+
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {precision!r}; accepted: {', '.join(PRECISIONS)}")
+    return native_bf16() if precision == "auto" else precision == "bf16"
 
 
 class TrainingInterrupted(RuntimeError):

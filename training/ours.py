@@ -31,9 +31,10 @@ from policies.learned.ours.configuration import OursConfig, preset
 from policies.learned.ours.modeling import (OursModel, graph_arrays, image_channels, round_to_half,
                                             save_checkpoint)
 from policies.shared.blocks import point_loss
+from policies.shared.hardware import cpu_model
 from policies.shared.observation import image_input, lift_pixel
 from training.demos import dataset_files, dataset_hash, read_demonstrations
-from training.loop import LoopConfig, plot_log, train
+from training.loop import LoopConfig, plot_log, train, uses_bf16
 from training.samples import Sample, augmentations, split_samples, view
 
 GRASP_THRESHOLD_M = 0.02    # tasks.primitive.PrimitiveConfig: the gripper takes the nearest vertex within this
@@ -251,7 +252,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                batch_size: int = 32, lr: float = 3e-4, seed: int = 0,
                threads: int = 2, demos: int | None = None, holdout_every: int = 10, paraphrase: bool = True,
                rotation: str = "pose-range", hand_order: str = "oracle", place_given_pick: bool = False,
-               quiet: bool = False, command: str = "") -> dict[str, Any]:
+               precision: str = "auto", quiet: bool = False, command: str = "") -> dict[str, Any]:
     """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png)."""
     from policies.shared.edge_gnn import load_edge_gnn
     from policies.shared.text import load_text_encoder
@@ -304,7 +305,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
         return action_loss(model(**train_tensors.inputs(batch), **given), rows["pick_px"][batch],
                            rows["place_px"][batch], rows["hands"][batch], config, hand_order)
 
-    loop = LoopConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed)
+    loop = LoopConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, bf16=uses_bf16(precision))
     log = train(model, len(train_tensors), loss_fn,
                 lambda: evaluate_actions(model, validation_tensors, validation_samples, 1),
                 loop, out_path.with_suffix(".state"), out_path.with_suffix(".log.jsonl"), identity, quiet)
@@ -324,7 +325,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 "validation_samples": len(validation_samples), "variants": variants, "paraphrase": paraphrase, "rotation": rotation,
                 "hand_order": hand_order, "loop": asdict(loop),
                 "seconds": round(training_s, 1), "preparation_seconds": round(prepared_s, 1), "threads": threads,
-                "cpu": platform.processor() or platform.machine(), "command": command,
+                "cpu": cpu_model() or platform.processor() or platform.machine(), "command": command,
                 "gnn": identity["gnn"], "torch": str(torch.__version__)}
     save_checkpoint(out_path, model, metadata, half=True)
     plot_log(log, out_path.with_suffix(".png"), f"{metadata['policy']} ({config_name})")

@@ -25,8 +25,9 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
+
+from policies.shared.hardware import cpu_model
 
 if TYPE_CHECKING:  # only for type checkers; keeps torch (and the simulator) out of the import path
     import torch
@@ -181,17 +182,6 @@ def measure_latency(
     }
 
 
-def _cpu_model_name() -> str:
-    """CPU model from /proc/cpuinfo (Linux); empty when unavailable."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return ""
-
-
 def _describe_device(module: "torch.nn.Module") -> str:
     """Human-readable device of the module's parameters, for the latency column."""
     import torch
@@ -201,7 +191,7 @@ def _describe_device(module: "torch.nn.Module") -> str:
     if device.type == "cuda":
         return f"cuda: {torch.cuda.get_device_name(device)}"
     if device.type == "cpu":
-        model = _cpu_model_name()
+        model = cpu_model()
         return f"cpu: {model}" if model else "cpu"
     return str(device)
 

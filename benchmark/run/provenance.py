@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from policies.base import module_files
+from policies.shared.hardware import cpu_model
 
 
 def file_entry(path: str | None) -> dict | None:
@@ -85,7 +86,7 @@ def package_versions() -> dict[str, str]:
     # Results repeat bit for bit on one kind of CPU, not across kinds (math libraries choose their code by
     # CPU features): the same code and packages on another machine ended two noisy T-shirt episodes of
     # 300 (sigma 1.5 mm) differently.
-    versions["cpu"] = f"{platform.machine()} {_cpu_model()}".strip()
+    versions["cpu"] = f"{platform.machine()} {cpu_model() or platform.processor()}".strip()
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
                                 text=True, timeout=10, check=True).stdout.strip()
@@ -93,16 +94,6 @@ def package_versions() -> dict[str, str]:
     except (OSError, subprocess.SubprocessError):
         pass   # not a git checkout (an installed wheel): the source hash in the config still identifies it
     return versions
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
 
 
 def run_config(*, policy: str, policy_class: type, policy_options: dict[str, Any], checkpoint: str | None,
