@@ -29,6 +29,7 @@ from benchmark.run.provenance import file_entry, package_versions
 from benchmark.run.runner import run
 from benchmark.run.store import read_finished
 from benchmark.validate import PROBES
+from policies.shared.hardware import same_cpu_kind
 
 BASELINE_DIR = Path(__file__).resolve().parent.parent / "reports" / "regression"
 TOLERANCE_MM = 0.001         # errors agree to 1 micrometre on one kind of CPU (they repeat bit for bit)
@@ -268,7 +269,7 @@ def regress(wanted: tuple[str, ...] | None = None, update: bool = False, workers
         moved = compare(policy.label, baseline, rows)
         if not moved:
             stdout.write(f"{policy.label}: {len(rows)} episodes as in the baseline ({took:.0f} s)\n")
-        elif entry["cpu"] != cpu:
+        elif not same_cpu_kind(entry["cpu"], cpu):
             stdout.write(f"{policy.label}: {len(moved)} differences, expected: the baseline was made on "
                          f"{entry['cpu']!r}, this is {cpu!r} (results repeat bit for bit on one kind of CPU "
                          f"only); not failed\n{format_moved(moved)}\n")

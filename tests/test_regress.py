@@ -5,6 +5,7 @@ from __future__ import annotations
 import inspect
 import io
 import json
+import platform
 from pathlib import Path
 
 import pytest
@@ -13,6 +14,7 @@ import torch
 from benchmark.regress import SUITE, Case, SuitePolicy, compare, regress, run_suite, suite_policies
 from benchmark.validate import PROBES
 from policies.registry import packaged_checkpoint
+from policies.shared.hardware import cpu_kind, same_cpu_kind, vector_width
 from tasks.env import FoldingEnv, TaskSpec, plan_episode
 from tasks.families import subtask_roles
 from tasks.instructions import load_instruction_file
@@ -94,6 +96,23 @@ def test_the_check_passes_when_nothing_changed_and_fails_when_friction_changes(t
     index.write_text(json.dumps(entries))
     code, text = _regress(tmp_path, "c", noisy)
     assert code == 0 and "expected" in text and "another CPU" in text
+    # One model name at another vector width is another kind too (AVX-512 and AVX2 EPYCs simulate apart).
+    if vector_width():
+        entries[noisy.label]["cpu"] = f"{cpu_kind().rpartition(' [')[0]} [another-width]"
+        index.write_text(json.dumps(entries))
+        code, text = _regress(tmp_path, "c", noisy)
+        assert code == 0 and "expected" in text and "another-width" in text
+
+
+def test_a_cpu_kind_is_machine_model_and_vector_width() -> None:
+    assert vector_width(frozenset({"sse4_2", "avx2", "avx512f"})) == "avx512"
+    assert vector_width(frozenset({"sse4_2", "avx2", "fma"})) == "avx2" and vector_width(frozenset({"asimd"})) == ""
+    assert same_cpu_kind("x86_64 AMD EPYC [avx2]", "x86_64 AMD EPYC [avx2]")
+    assert not same_cpu_kind("x86_64 AMD EPYC [avx512]", "x86_64 AMD EPYC [avx2]")
+    assert not same_cpu_kind("x86_64 AMD EPYC [avx2]", "x86_64 Intel(R) Xeon(R) Processor [avx2]")
+    # a baseline written before the width was recorded matches on machine and model
+    assert same_cpu_kind("x86_64 Intel(R) Xeon(R) Processor", "x86_64 Intel(R) Xeon(R) Processor [avx512]")
+    assert cpu_kind().startswith(platform.machine())
 
 
 def test_the_check_fails_for_another_offset_and_for_a_perturbed_weight(tmp_path: Path) -> None:

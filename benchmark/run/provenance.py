@@ -10,7 +10,6 @@ policy's run folders resumable.
 from __future__ import annotations
 
 import hashlib
-import platform
 import subprocess
 import sys
 from importlib import metadata
@@ -18,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from policies.base import module_files
-from policies.shared.hardware import cpu_model
+from policies.shared.hardware import cpu_kind
 
 
 def file_entry(path: str | None) -> dict | None:
@@ -86,7 +85,7 @@ def package_versions() -> dict[str, str]:
     # Results repeat bit for bit on one kind of CPU, not across kinds (math libraries choose their code by
     # CPU features): the same code and packages on another machine ended two noisy T-shirt episodes of
     # 300 (sigma 1.5 mm) differently.
-    versions["cpu"] = f"{platform.machine()} {cpu_model() or platform.processor()}".strip()
+    versions["cpu"] = cpu_kind()
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
                                 text=True, timeout=10, check=True).stdout.strip()

@@ -6,7 +6,7 @@
 - edge_gnn.py: the frozen edge GNN whose node features the graph tokens carry;
 - text.py: the frozen text encoders (`minilm`, `clip`) behind one interface;
 - blocks.py: small network blocks (point heads, the place head told its pick);
-- hardware.py: the CPU's model and whether it computes bf16 natively.
+- hardware.py: the CPU's kind (model, vector width) and whether it computes bf16 natively.
 
 Importing this package imports no torch; the modules that need it import it themselves.
 """

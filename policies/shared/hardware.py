@@ -6,6 +6,7 @@ them oneDNN emulates bf16 and the same step is about 10x slower (docs/learned_po
 """
 from __future__ import annotations
 
+import platform
 from functools import lru_cache
 from pathlib import Path
 
@@ -40,6 +41,34 @@ def cpu_flags() -> frozenset[str]:
     """The CPU's feature flags (x86 `flags`, Arm `Features`); empty when unknown."""
     fields = _cpuinfo_first_processor()
     return frozenset((fields.get("flags") or fields.get("features") or "").split())
+
+
+def vector_width(flags: frozenset[str] | None = None) -> str:
+    """The widest x86 vector extension ("avx512", "avx2", "sse4_2"); empty when none is listed or not x86."""
+    flags = cpu_flags() if flags is None else flags
+    for name, flag in (("avx512", "avx512f"), ("avx2", "avx2"), ("sse4_2", "sse4_2")):
+        if flag in flags:
+            return name
+    return ""
+
+
+def cpu_kind() -> str:
+    """What results repeat bit for bit on: machine, model and vector width ("x86_64 AMD EPYC [avx2]").
+    Two EPYCs with one model name but other vector widths collected different demonstrations."""
+    model = cpu_model() or platform.processor()
+    width = vector_width()
+    return " ".join(part for part in (platform.machine(), model, f"[{width}]" if width else "") if part)
+
+
+def same_cpu_kind(first: str, second: str) -> bool:
+    """Whether two `cpu_kind` strings name one kind; one written before the vector width was recorded
+    (no "[...]") matches on machine and model alone."""
+    def split(kind: str) -> tuple[str, str | None]:
+        base, bracket, rest = kind.rpartition(" [")
+        return (base, rest.rstrip("]")) if bracket and kind.endswith("]") else (kind, None)
+
+    (base_a, width_a), (base_b, width_b) = split(first), split(second)
+    return base_a == base_b and (width_a is None or width_b is None or width_a == width_b)
 
 
 def native_bf16(flags: frozenset[str] | None = None) -> bool:
