@@ -17,7 +17,6 @@
 from __future__ import annotations
 
 import json
-import platform
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -31,7 +30,7 @@ from policies.learned.ours.configuration import OursConfig, preset
 from policies.learned.ours.modeling import (OursModel, graph_arrays, image_channels, round_to_half,
                                             save_checkpoint)
 from policies.shared.blocks import point_loss
-from policies.shared.hardware import cpu_model
+from policies.shared.hardware import cpu_kind
 from policies.shared.observation import image_input, lift_pixel
 from training.demos import dataset_files, dataset_hash, read_demonstrations
 from training.loop import LoopConfig, plot_log, train, uses_bf16
@@ -325,7 +324,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 "validation_samples": len(validation_samples), "variants": variants, "paraphrase": paraphrase, "rotation": rotation,
                 "hand_order": hand_order, "loop": asdict(loop),
                 "seconds": round(training_s, 1), "preparation_seconds": round(prepared_s, 1), "threads": threads,
-                "cpu": cpu_model() or platform.processor() or platform.machine(), "command": command,
+                "cpu": cpu_kind(), "command": command,
                 "gnn": identity["gnn"], "torch": str(torch.__version__)}
     save_checkpoint(out_path, model, metadata, half=True)
     plot_log(log, out_path.with_suffix(".png"), f"{metadata['policy']} ({config_name})")

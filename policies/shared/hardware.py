@@ -1,6 +1,7 @@
 """What the CPU is and what it computes natively, read from /proc/cpuinfo (Linux; elsewhere nothing is known).
 
-Runs record the CPU model because results repeat bit for bit only on one kind of CPU. Training asks
+Runs and checkpoints record the CPU's kind (machine, model, vector width) because results repeat bit for
+bit only on one kind of CPU. Training asks
 whether bf16 is native: with AVX512-BF16 or AMX a bf16 autocast step is 2-3x faster than float32, without
 them oneDNN emulates bf16 and the same step is about 10x slower (docs/learned_policies.md, "Precision").
 """
