@@ -172,6 +172,12 @@ def _parser() -> argparse.ArgumentParser:
     trainer.add_argument("--precision", default="auto", choices=("auto", "bf16", "float32"),
                          help="auto (default): bf16 autocast where the CPU computes bf16 natively (AVX512-BF16, "
                               "AMX), float32 elsewhere, where emulated bf16 is about 10x slower")
+    trainer.add_argument("--init", default=None, metavar="CHECKPOINT",
+                         help="fine-tune: start from this checkpoint's network (same configuration but for the "
+                              "kind of place head, which then starts afresh; its edge GNN)")
+    trainer.add_argument("--train-blocks", type=int, default=None, metavar="N",
+                         help="with --init: train only the last N encoder blocks (0: none) and the heads (the frozen "
+                              "blocks' output is computed once, so an epoch costs the trained part only)")
     trainer.add_argument("--quiet", action="store_true", help="no progress bar")
 
     predict = commands.add_parser("predict", help="one action of a policy for a depth image from a top-down camera, "
@@ -436,8 +442,8 @@ def _train(args: argparse.Namespace, command: str) -> int:
                                 batch_size=args.batch_size, lr=args.lr, seed=args.seed, threads=args.threads,
                                 demos=args.demos, holdout_every=args.holdout_every, paraphrase=args.paraphrase,
                                 rotation=args.rotation, hand_order=args.hand_order,
-                                place_given_pick=args.place_given_pick, precision=args.precision, quiet=args.quiet,
-                                command=command)
+                                place_given_pick=args.place_given_pick, precision=args.precision,
+                                init=args.init, train_blocks=args.train_blocks, quiet=args.quiet, command=command)
     except (DemoFileError, FileNotFoundError, ValueError) as error:
         raise UsageError(str(error)) from None
     except TrainingInterrupted as error:

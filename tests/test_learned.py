@@ -257,6 +257,54 @@ def test_an_interrupted_training_resumes_to_the_same_weights(demos: Path, checkp
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_the_network_split_at_a_block_is_the_whole_network() -> None:
+    torch.manual_seed(0)
+    model = OursModel(OursConfig(dim=32, depth=3, heads=2, nodes=16, gnn_width=8)).eval()
+    inputs = {"image": torch.randn(2, 2, 224, 224), "text": torch.randn(2, 32, 384),
+              "text_mask": torch.ones(2, 32, dtype=torch.bool), "node_features": torch.randn(2, 16, 8),
+              "node_uv": torch.rand(2, 16, 2) * 224, "node_valid": torch.ones(2, 16, dtype=torch.bool)}
+    whole = model(**inputs)
+    tokens, padding = model.embed(**inputs, blocks=2)
+    split = model.decode(tokens, padding, inputs["node_uv"], inputs["node_valid"], first_block=2)
+    assert all(torch.equal(whole[k], split[k]) for k in ("pick_logits", "pick_offsets", "place_logits", "pooled"))
+
+
+def test_a_fine_tuning_trains_only_the_last_blocks_and_the_heads(demos: Path, checkpoint: Path, tmp_path: Path) -> None:
+    from policies.learned.ours.modeling import file_sha256
+    from training.ours import train_ours
+
+    out = tmp_path / "fine.pt"
+    meta = train_ours(str(demos), str(out), use_graph=False, epochs=1, variants=1, batch_size=8, threads=1,
+                      holdout_every=3, place_given_pick=True, lr=1e-3, init=str(checkpoint), train_blocks=1, quiet=True)
+    before, after = read_checkpoint(checkpoint)["state_dict"], read_checkpoint(out)["state_dict"]
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert any(k.startswith("encoder.blocks.3.") for k in changed) and any(k.startswith("place_head.") for k in changed)
+    trained = ("encoder.blocks.3.", "encoder.norm.", "pick_head.", "place_head.", "two_handed.", "success.", "completes.")
+    assert all(k.startswith(trained) for k in changed), sorted(changed)
+    assert meta["init"]["sha256"] == file_sha256(checkpoint) and meta["train_blocks"] == 1
+    # The heads alone, with a place head of the other kind (not told its pick), which starts afresh.
+    heads = tmp_path / "heads.pt"
+    train_ours(str(demos), str(heads), use_graph=False, epochs=1, variants=1, batch_size=8, threads=1,
+               holdout_every=3, init=str(checkpoint), train_blocks=0, quiet=True)
+    payload = read_checkpoint(heads)
+    assert payload["config"]["place_given_pick"] is False and "place_head.out.1.weight" not in payload["state_dict"]
+    assert all(torch.equal(before[k], payload["state_dict"][k]) for k in before if k.startswith("encoder.blocks."))
+
+
+def test_a_fine_tuning_refuses_what_it_cannot_start_from(demos: Path, checkpoint: Path, tmp_path: Path, capsys) -> None:
+    base = ["train", "--data", str(demos), "--out", str(tmp_path / "x.pt"), "--holdout-every", "3", "--quiet"]
+    assert main([*base, "--policy", "ours-nograph", "--train-blocks", "1"]) == 2
+    assert "--train-blocks fine-tunes a trained network: give it one with --init CHECKPOINT" in capsys.readouterr().err
+    assert main([*base, "--policy", "ours-nograph", "--init", str(checkpoint), "--config", "paper"]) == 2
+    assert "holds another network: depth 4 (asked 8), dim 256 (asked 512)" in capsys.readouterr().err
+    assert main([*base, "--policy", "ours-nograph", "--init", str(checkpoint), "--train-blocks", "5"]) == 2
+    assert "--train-blocks must be between 0 (the heads alone) and the encoder's depth 4, got 5" in capsys.readouterr().err
+    assert main([*base, "--policy", "ours", "--init", str(checkpoint), "--gnn", str(checkpoint)]) == 2
+    assert "--init brings its checkpoint's edge GNN: leave out --gnn" in capsys.readouterr().err
+    assert main([*base, "--policy", "ours-nograph", "--init", str(tmp_path / "missing.pt")]) == 2
+    assert "missing.pt not found" in capsys.readouterr().err
+
+
 def test_bad_checkpoints_are_clear_errors(checkpoint: Path, tmp_path: Path) -> None:
     from policies.registry import load_policy
 

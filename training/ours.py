@@ -27,7 +27,7 @@ import torch
 from torch.nn import functional as F
 
 from policies.learned.ours.configuration import OursConfig, preset
-from policies.learned.ours.modeling import (OursModel, graph_arrays, image_channels, round_to_half,
+from policies.learned.ours.modeling import (OursModel, file_sha256, graph_arrays, image_channels, round_to_half,
                                             save_checkpoint)
 from policies.shared.blocks import point_loss
 from policies.shared.hardware import cpu_kind
@@ -50,6 +50,17 @@ class Tensors:
 
     def __len__(self) -> int:
         return len(self.rows["image"])
+
+    def cache_prefix(self, model: OursModel, blocks: int, chunk: int = 64) -> None:
+        """Every row's tokens after the network's first `blocks` (frozen) encoder blocks, kept in float32 so
+        that training on them is training on the full network's own activations."""
+        tokens, padding = [], []
+        with torch.no_grad():
+            for index in torch.arange(len(self)).split(chunk):
+                t, p = model.embed(**self.inputs(index), blocks=blocks)
+                tokens.append(t.float())
+                padding.append(p)
+        self.rows["prefix"], self.rows["padding"] = torch.cat(tokens), torch.cat(padding)
 
     def inputs(self, index: torch.Tensor) -> dict[str, torch.Tensor]:
         rows = self.rows
@@ -251,8 +262,14 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                batch_size: int = 32, lr: float = 3e-4, seed: int = 0,
                threads: int = 2, demos: int | None = None, holdout_every: int = 10, paraphrase: bool = True,
                rotation: str = "pose-range", hand_order: str = "oracle", place_given_pick: bool = False,
-               precision: str = "auto", quiet: bool = False, command: str = "") -> dict[str, Any]:
-    """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png)."""
+               precision: str = "auto", init: str | None = None, train_blocks: int | None = None,
+               quiet: bool = False, command: str = "") -> dict[str, Any]:
+    """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png).
+
+    `init`: start from this checkpoint's weights (the same configuration, but for the kind of place head,
+    which then starts afresh; its frozen edge GNN too) instead of a fresh network. `train_blocks` (with
+    `init`): train only the last N encoder blocks (0: none) and the heads; the frozen part's output is
+    computed once per training row, so an epoch costs the trained part only."""
     from policies.shared.edge_gnn import load_edge_gnn
     from policies.shared.text import load_text_encoder
 
@@ -261,6 +278,10 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     if place_given_pick and hand_order == "either":
         raise ValueError("--hand-order either swaps the hands after the place has been told its hand's pick; "
                          "use --hand-order oracle with --place-given-pick")
+    if train_blocks is not None and init is None:
+        raise ValueError("--train-blocks fine-tunes a trained network: give it one with --init CHECKPOINT")
+    if init is not None and gnn_path is not None:
+        raise ValueError("--init brings its checkpoint's edge GNN: leave out --gnn")
     torch.set_num_threads(threads)
     torch.manual_seed(seed)   # parameter initialisation; the loop seeds its own generators
     started = time.perf_counter()
@@ -272,8 +293,11 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     per_family = {f: sum(d.family == f for d in demonstrations) for f in dict.fromkeys(d.family for d in demonstrations)}
     train_samples, validation_samples = split_samples(demonstrations, holdout_every)
     del demonstrations
-    gnn = None
-    if use_graph:
+    gnn = start = None
+    if init is not None:
+        start = _initial_model(init, config, train_blocks)
+        gnn = start.gnn
+    elif use_graph:
         if gnn_path is None:
             raise ValueError("`ours` needs the trained edge GNN: pass --gnn FILE (bench train --policy edge-gnn)")
         gnn = load_edge_gnn(gnn_path)
@@ -284,16 +308,23 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                                   rotation=rotation)
     validation_tensors = build_tensors(validation_samples, config, 1, seed, encoder, gnn)
     prepared_s = time.perf_counter() - started
-    model = OursModel(config, gnn)
+    model = OursModel(config, gnn) if start is None else start
     for head in (model.success, model.completes):
         head.requires_grad_(False)
+    frozen_blocks = 0 if train_blocks is None else config.depth - train_blocks
+    if train_blocks is not None:
+        for name, parameter in model.named_parameters():
+            parameter.requires_grad_(_trained_in_fine_tuning(name, frozen_blocks))
+    if frozen_blocks:
+        train_tensors.cache_prefix(model, frozen_blocks)
     out_path = Path(out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     identity = {"config": config.to_dict(), "dataset": dataset_hash(files), "variants": variants,
                 "holdout_every": holdout_every, "paraphrase": paraphrase,
                 **({} if rotation == "small" else {"rotation": rotation}),
                 **({} if hand_order == "either" else {"hand_order": hand_order}),
-                "demos_per_family": per_family, "gnn": None if gnn_path is None else Path(gnn_path).name}
+                "demos_per_family": per_family, "gnn": None if gnn_path is None else Path(gnn_path).name,
+                **({} if init is None else {"init": file_sha256(init), "train_blocks": train_blocks})}
 
     if config.place_given_pick:
         jitter = torch.randn(len(train_tensors), 2, 2, generator=torch.Generator().manual_seed(seed + 13)) * PICK_JITTER_PX
@@ -301,8 +332,12 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     def loss_fn(batch: torch.Tensor):
         rows = train_tensors.rows
         given = {"pick_px": rows["pick_px"][batch] + jitter[batch]} if config.place_given_pick else {}
-        return action_loss(model(**train_tensors.inputs(batch), **given), rows["pick_px"][batch],
-                           rows["place_px"][batch], rows["hands"][batch], config, hand_order)
+        if frozen_blocks:
+            graph = {"node_uv": rows["node_uv"][batch], "node_valid": rows["node_valid"][batch]} if config.use_graph else {}
+            out = model.decode(rows["prefix"][batch], rows["padding"][batch], **graph, **given, first_block=frozen_blocks)
+        else:
+            out = model(**train_tensors.inputs(batch), **given)
+        return action_loss(out, rows["pick_px"][batch], rows["place_px"][batch], rows["hands"][batch], config, hand_order)
 
     loop = LoopConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, bf16=uses_bf16(precision))
     log = train(model, len(train_tensors), loss_fn,
@@ -325,11 +360,48 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 "hand_order": hand_order, "loop": asdict(loop),
                 "seconds": round(training_s, 1), "preparation_seconds": round(prepared_s, 1), "threads": threads,
                 "cpu": cpu_kind(), "command": command,
-                "gnn": identity["gnn"], "torch": str(torch.__version__)}
+                "gnn": identity["gnn"], "torch": str(torch.__version__),
+                **({} if init is None else {"init": _init_record(init), "train_blocks": train_blocks})}
     save_checkpoint(out_path, model, metadata, half=True)
     plot_log(log, out_path.with_suffix(".png"), f"{metadata['policy']} ({config_name})")
     out_path.with_suffix(".json").write_text(json.dumps(metadata, indent=2) + "\n")
     return metadata
+
+
+def _initial_model(path: str, config: OursConfig, train_blocks: int | None) -> OursModel:
+    """The network of checkpoint `path` (to fine-tune), checked against the configuration asked for; a place
+    head of the other kind (`place_given_pick`) is the one thing that may differ, and it starts afresh."""
+    from policies.learned.ours.modeling import build_model, read_checkpoint
+
+    payload = read_checkpoint(path)
+    theirs, ours = payload["config"], config.to_dict()
+    differing = sorted(k for k in ours if k != "place_given_pick" and theirs.get(k) != ours[k])
+    if differing:
+        raise ValueError(f"--init {path} holds another network: {', '.join(f'{k} {theirs.get(k)!r} (asked {ours[k]!r})' for k in differing)}")
+    if train_blocks is not None and not 0 <= train_blocks <= config.depth:
+        raise ValueError(f"--train-blocks must be between 0 (the heads alone) and the encoder's depth {config.depth}, "
+                         f"got {train_blocks}")
+    if bool(theirs.get("place_given_pick")) == config.place_given_pick:
+        return build_model(payload, path)
+    return build_model(payload, path, config, fresh="place_head")
+
+
+#: What a fine-tuning with frozen first blocks trains besides the last blocks: the final norm and the action heads.
+FINE_TUNED_HEADS = ("encoder.norm.", "pick_head.", "place_head.", "two_handed.")
+
+
+def _trained_in_fine_tuning(name: str, frozen_blocks: int) -> bool:
+    if name.startswith("encoder.blocks."):
+        return int(name.split(".")[2]) >= frozen_blocks
+    return name.startswith(FINE_TUNED_HEADS)
+
+
+def _init_record(path: str) -> dict[str, Any]:
+    from policies.learned.ours.modeling import read_checkpoint
+
+    metadata = read_checkpoint(path)["metadata"]
+    return {"checkpoint": Path(path).name, "sha256": file_sha256(path), "dataset_hash": metadata.get("dataset_hash"),
+            "cpu": metadata.get("cpu"), "command": metadata.get("command")}
 
 
 def _simulator_of(path: Path) -> str:

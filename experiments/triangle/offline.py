@@ -1,5 +1,5 @@
 """Per step of the triangle's demonstrations: does the shipped policy's pick take the oracle's corner, and how far is
-its place, on training and held-out instances? `python offline.py ours|ours-nograph FAMILY`"""
+its place, on training and held-out instances? `python offline.py ours|ours-nograph FAMILY [CHECKPOINT]`"""
 import sys
 import numpy as np
 from policies.learned.ours.configuration import OursPolicy, OursNoGraphPolicy
@@ -10,7 +10,8 @@ from training.samples import samples_of, is_validation
 
 name, family = sys.argv[1], sys.argv[2]
 cls = OursPolicy if name == "ours" else OursNoGraphPolicy
-runtime = cls.from_checkpoint(str(cls.default_checkpoint()), threads=1)._runtime
+path = sys.argv[3] if len(sys.argv) > 3 else str(cls.default_checkpoint())
+runtime = cls.from_checkpoint(path, threads=1)._runtime
 stats = {}
 for demo in read_demonstrations(f"data/demos/{family}.hdf5"):
     for s in samples_of(demo):

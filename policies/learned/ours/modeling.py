@@ -103,6 +103,13 @@ class OursModel(nn.Module):
                 node_valid: torch.Tensor | None = None, pick_px: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """`pick_px` (B, hands, 2): the picks the place is conditioned on (training: the oracle's); by
         default the network's own choice."""
+        tokens, padding = self.embed(image, text, text_mask, node_features, node_uv, node_valid)
+        return self.decode(tokens, padding, node_uv, node_valid, pick_px)
+
+    def embed(self, image: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor,
+              node_features: torch.Tensor | None = None, node_uv: torch.Tensor | None = None,
+              node_valid: torch.Tensor | None = None, blocks: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+        """The token sequence (B, T, D) and its key padding (B, T), after the first `blocks` encoder blocks."""
         batch = image.shape[0]
         heads = self.head_tokens.expand(batch, -1, -1) + self.modality.weight[None]
         parts = [heads[:, :1], self.text_embed(text) + self.text_positions + self.modality.weight[0],
@@ -115,14 +122,27 @@ class OursModel(nn.Module):
                      + self.modality.weight[2])
             parts += [heads[:, 2:3], nodes]
             keep += [ones, node_valid]
-        tokens = self.encoder(torch.cat(parts, dim=1), key_padding=~torch.cat(keep, dim=1))
-        text_end = 1 + text.shape[1]
+        tokens, padding = torch.cat(parts, dim=1), ~torch.cat(keep, dim=1)
+        for block in self.encoder.blocks[:blocks]:
+            tokens = block(tokens, padding)
+        return tokens, padding
+
+    def decode(self, tokens: torch.Tensor, padding: torch.Tensor, node_uv: torch.Tensor | None = None,
+               node_valid: torch.Tensor | None = None, pick_px: torch.Tensor | None = None,
+               first_block: int = 0) -> dict[str, torch.Tensor]:
+        """The encoder's blocks from `first_block` on, then the heads (what `forward` returns). Splitting
+        here lets a fine-tuning compute the frozen first blocks once (training.ours, `train_blocks`)."""
+        for block in self.encoder.blocks[first_block:]:
+            tokens = block(tokens, padding)
+        tokens = self.encoder.norm(tokens)
+        batch = tokens.shape[0]
+        text_end = 1 + self.config.text_tokens
         image_end = text_end + 1 + self.anchors.shape[0]
         head_index = [0, text_end] + ([image_end] if self.config.use_graph else [])
         pooled = tokens[:, head_index].reshape(batch, -1)
         patch_tokens = tokens[:, text_end + 1:image_end]
         anchors = self.anchors.expand(batch, -1, -1)
-        patch_valid = torch.ones(batch, anchors.shape[1], dtype=torch.bool, device=image.device)
+        patch_valid = torch.ones(batch, anchors.shape[1], dtype=torch.bool, device=tokens.device)
         if self.config.use_graph:
             pick_logits, pick_offsets = self.pick_head(tokens[:, image_end + 1:])
             pick_anchors, pick_valid = node_uv, node_valid
@@ -268,17 +288,23 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     return payload
 
 
-def build_model(payload: dict[str, Any], path: str | Path = "<memory>") -> OursModel:
+def build_model(payload: dict[str, Any], path: str | Path = "<memory>", config: OursConfig | None = None,
+                fresh: str | None = None) -> OursModel:
+    """The network a checkpoint describes, with its weights; with `config` and `fresh` (a module name such as
+    "place_head"), a network of `config` that takes every weight but that module's, which starts afresh."""
     try:
-        config = OursConfig.from_dict(payload["config"])
+        config = config or OursConfig.from_dict(payload["config"])
         gnn = None
         if config.use_graph:
             from policies.shared.edge_gnn import EdgeGNN
 
             gnn = EdgeGNN(**payload["gnn_config"])
         model = OursModel(config, gnn)
-        state = {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
-        model.load_state_dict(state)
+        state = {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()
+                 if fresh is None or not k.startswith(fresh + ".")}
+        missing, unexpected = model.load_state_dict(state, strict=fresh is None)
+        if unexpected or any(not k.startswith(f"{fresh}.") for k in missing):
+            raise RuntimeError(f"missing keys {missing}, unexpected keys {unexpected}")
     except (KeyError, TypeError, ValueError, RuntimeError) as error:
         raise PolicyLoadError(f"checkpoint {path} does not fit the network it describes: "
                               f"{type(error).__name__}: {error}") from None
