@@ -254,24 +254,7 @@ class FoldingEnv(dm_env.Environment):
 
     def action_for(self, move: Move) -> PickPlace:
         """The scripted action of any move of this family (not only the planned one) in the current state."""
-        keypoints = self.keypoint_positions()
-        pick, target = keypoints[move.pick], keypoints[move.target]
-        place = pick + move.gamma * (target - pick)
-        if move.gamma == 1.0 and self.cloth.keypoints[move.target] in self._outline:
-            # Onto, not over, the edge: a keypoint put exactly on another edge's keypoint lies on a cliff
-            # (2 mm beyond the stack's corner a towel's flap slid off it and the fold moved 18 mm). A target
-            # inside the cloth (a T-shirt sleeve's, mirrored across the side seam) has no cliff, and there
-            # the margin did harm: it put the fold line half a cell off the seam's column of vertices, the
-            # crease snapped back to a column, and the sleeve's tip sprang 8-14 mm back after release.
-            horizontal = np.linalg.norm((target - pick)[:2])
-            if horizontal > 2 * PLACE_MARGIN_M:
-                place[:2] -= PLACE_MARGIN_M * (target - pick)[:2] / horizontal
-        place[2] = target[2]
-        # A vertex pressed into the soft table contact can sit a fraction of a millimetre below z = 0:
-        # the oracle, like a camera, sees it on the table top.
-        pick, place = pick.copy(), place.copy()
-        pick[2], place[2] = max(pick[2], 0.0), max(place[2], 0.0)
-        return PickPlace(pick, place)
+        return scripted_pick_place(self.keypoint_positions(), move, self.cloth.keypoints[move.target] in self._outline)
 
     # -- branching: what the oracle would have done from this very state -------------------------------
     def save_state(self) -> SimState:
@@ -332,6 +315,29 @@ class FoldingEnv(dm_env.Environment):
             return 0.0
         return -mean_particle_error(self.cloth_positions(), self.reference_states[self._step - 1])
 
+
+
+def scripted_pick_place(keypoints: dict[str, np.ndarray], move: Move, target_on_outline: bool) -> PickPlace:
+    """The oracle's action for `move` from the keypoints' true positions (world metres): the pick keypoint,
+    put down `move.gamma` of the way to the target keypoint. A pure function, so that training can label
+    any cloth state it holds the particles of (training.samples.relabelled_samples)."""
+    pick, target = keypoints[move.pick], keypoints[move.target]
+    place = pick + move.gamma * (target - pick)
+    if move.gamma == 1.0 and target_on_outline:
+        # Onto, not over, the edge: a keypoint put exactly on another edge's keypoint lies on a cliff
+        # (2 mm beyond the stack's corner a towel's flap slid off it and the fold moved 18 mm). A target
+        # inside the cloth (a T-shirt sleeve's, mirrored across the side seam) has no cliff, and there
+        # the margin did harm: it put the fold line half a cell off the seam's column of vertices, the
+        # crease snapped back to a column, and the sleeve's tip sprang 8-14 mm back after release.
+        horizontal = np.linalg.norm((target - pick)[:2])
+        if horizontal > 2 * PLACE_MARGIN_M:
+            place[:2] -= PLACE_MARGIN_M * (target - pick)[:2] / horizontal
+    place[2] = target[2]
+    # A vertex pressed into the soft table contact can sit a fraction of a millimetre below z = 0:
+    # the oracle, like a camera, sees it on the table top.
+    pick, place = pick.copy(), place.copy()
+    pick[2], place[2] = max(pick[2], 0.0), max(place[2], 0.0)
+    return PickPlace(pick, place)
 
 def oracle_rollout(spec: TaskSpec, custom_instructions: tuple[instruction_sets.Instruction, ...] | None = None,
                    render_observations: bool = False, **env_kwargs) -> tuple[list[np.ndarray], str | None]:

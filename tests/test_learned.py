@@ -116,6 +116,50 @@ def test_pose_range_views_stay_in_the_family_s_range_and_are_seeded(demos: Path)
         augmentations(train, 3, seed=0, rotation="huge")
 
 
+def test_the_oracle_s_rule_on_the_recorded_particles_gives_the_recorded_action(demos: Path) -> None:
+    """What makes relabelling sound: the oracle's action is a function of the particles a demonstration keeps."""
+    from tasks.cloth import ClothMesh
+    from tasks.env import scripted_pick_place
+    from tasks.families import get_family
+
+    for family_id in ("corner", "half"):
+        family = get_family(family_id)
+        for demo in read_demonstrations(demo_path(demos, family_id)):
+            outline = ClothMesh(family.cloth_kind, demo.rest_positions, demo.triangles, demo.keypoints, 0.0).outline_vertices()
+            for t in demo.policy_steps():
+                subtask = family.subtasks[demo.subtask[t]]
+                k = demo.subtask[:t].count(subtask.id)
+                keypoints = {name: demo.particles[t][i].astype(np.float64) for name, i in demo.keypoints.items()}
+                for hand, move in enumerate(subtask.steps[k]):
+                    action = scripted_pick_place(keypoints, move, demo.keypoints[move.target] in outline)
+                    assert np.abs(action.pick - demo.pick[t][hand]).max() < 1e-6
+                    assert np.abs(action.place - demo.place[t][hand]).max() < 1e-6
+
+
+def test_relabelled_samples_are_the_other_seen_subtasks_a_state_admits(demos: Path) -> None:
+    from tasks.families import get_family
+    from tasks.instructions import instructions_for
+    from training.samples import relabelled_samples, samples_of
+
+    for demo in read_demonstrations(demo_path(demos, "half")):
+        own, extra = samples_of(demo), relabelled_samples(demo)
+        # From the flat cloth every other seen direction ("down" is the unseen one); after the corners, none.
+        assert sorted(s.subtask for s in extra) == sorted({"left", "right", "up"} - {demo.subtask[0]})
+        for sample in extra:
+            assert sample.relabelled and sample.step == 0 and sample.two_handed and not sample.completes
+            assert np.array_equal(sample.depth, own[0].depth) and sample.after_depth is None
+            assert sample.instruction in {i.text for i in instructions_for("half", sample.subtask, "seen")}
+            corners = [demo.keypoints[m.pick] for m in get_family("half").subtasks[sample.subtask].steps[0]]
+            assert np.abs(sample.pick_px - demo.camera.world_to_pixel(demo.particles[0][corners])).max() < 1e-3
+        assert [s.instruction for s in extra] == [s.instruction for s in relabelled_samples(demo)]
+    for demo in read_demonstrations(demo_path(demos, "corner")):
+        for sample in relabelled_samples(demo):
+            # never a corner this episode has begun or done, nor the unseen bottom-right
+            assert sample.subtask not in demo.subtask[:sample.step + 1] and sample.subtask != "bottom_right"
+    train, validation = split_samples(read_demonstrations(demo_path(demos, "half")), every=3, relabel=True)
+    assert any(s.relabelled for s in train) and not any(s.relabelled for s in validation)
+
+
 def test_paraphrases_are_seen_phrasings_of_the_same_subtask_and_seeded(demos: Path) -> None:
     from tasks.instructions import instructions_for
     from training.ours import paraphrases
@@ -255,6 +299,15 @@ def test_an_interrupted_training_resumes_to_the_same_weights(demos: Path, checkp
     _train(demos, uninterrupted, epochs=2)
     a, b = read_checkpoint(out)["state_dict"], read_checkpoint(uninterrupted)["state_dict"]
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_relabelled_training_keeps_relabelled_steps_out_of_the_success_classifier(demos: Path, tmp_path: Path) -> None:
+    from training.ours import train_ours
+
+    meta = train_ours(str(demos), str(tmp_path / "r.pt"), use_graph=False, epochs=1, variants=1, batch_size=8,
+                      threads=1, holdout_every=3, relabel=True, quiet=True)
+    assert meta["relabelled_samples"] > 0 and meta["training_samples"] > meta["relabelled_samples"]
+    assert meta["validation"]["success_examples"] > 0
 
 
 def test_the_network_split_at_a_block_is_the_whole_network() -> None:

@@ -263,13 +263,14 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                threads: int = 2, demos: int | None = None, holdout_every: int = 10, paraphrase: bool = True,
                rotation: str = "pose-range", hand_order: str = "oracle", place_given_pick: bool = False,
                precision: str = "auto", init: str | None = None, train_blocks: int | None = None,
-               quiet: bool = False, command: str = "") -> dict[str, Any]:
+               relabel: bool = False, quiet: bool = False, command: str = "") -> dict[str, Any]:
     """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png).
 
     `init`: start from this checkpoint's weights (the same configuration, but for the kind of place head,
     which then starts afresh; its frozen edge GNN too) instead of a fresh network. `train_blocks` (with
     `init`): train only the last N encoder blocks (0: none) and the heads; the frozen part's output is
-    computed once per training row, so an epoch costs the trained part only."""
+    computed once per training row, so an epoch costs the trained part only. `relabel`: train on
+    training.samples.relabelled_samples too (other seen sub-tasks' oracle actions from the same states)."""
     from policies.shared.edge_gnn import load_edge_gnn
     from policies.shared.text import load_text_encoder
 
@@ -291,7 +292,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     files = dataset_files(data)
     demonstrations = [d for path in files for d in read_demonstrations(path, demos)]
     per_family = {f: sum(d.family == f for d in demonstrations) for f in dict.fromkeys(d.family for d in demonstrations)}
-    train_samples, validation_samples = split_samples(demonstrations, holdout_every)
+    train_samples, validation_samples = split_samples(demonstrations, holdout_every, relabel)
     del demonstrations
     gnn = start = None
     if init is not None:
@@ -324,7 +325,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 **({} if rotation == "small" else {"rotation": rotation}),
                 **({} if hand_order == "either" else {"hand_order": hand_order}),
                 "demos_per_family": per_family, "gnn": None if gnn_path is None else Path(gnn_path).name,
-                **({} if init is None else {"init": file_sha256(init), "train_blocks": train_blocks})}
+                **({} if init is None else {"init": file_sha256(init), "train_blocks": train_blocks}),
+                **({"relabel": True} if relabel else {})}
 
     if config.place_given_pick:
         jitter = torch.randn(len(train_tensors), 2, 2, generator=torch.Generator().manual_seed(seed + 13)) * PICK_JITTER_PX
@@ -345,10 +347,11 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 loop, out_path.with_suffix(".state"), out_path.with_suffix(".log.jsonl"), identity, quiet)
     model.eval()
     round_to_half(model)
-    all_samples = train_samples + validation_samples
+    observed = [s for s in train_samples if not s.relabelled]   # a relabelled step has no observation after it
+    all_samples = observed + validation_samples
     before = build_tensors(all_samples, config, 1, seed, encoder, gnn)
     after = build_tensors(all_samples, config, 1, seed, encoder, gnn, after=True)
-    classifiers = train_classifiers(model, before, after, len(train_samples), seed=seed)
+    classifiers = train_classifiers(model, before, after, len(observed), seed=seed)
     metrics = {**evaluate_actions(model, validation_tensors, validation_samples, 1), **classifiers,
                "node_argmax": evaluate_actions(model, validation_tensors, validation_samples, 1, pick_offset=False)}
     training_s = time.perf_counter() - started
@@ -356,6 +359,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 "demos_per_family": min(per_family.values()), "demos": per_family, "dataset_hash": identity["dataset"],
                 "simulator": _simulator_of(files[0]), "text_encoder": config.text_encoder,
                 "text_encoder_name": encoder.name, "validation": metrics, "training_samples": len(train_samples),
+                "relabelled_samples": len(train_samples) - len(observed),
                 "validation_samples": len(validation_samples), "variants": variants, "paraphrase": paraphrase, "rotation": rotation,
                 "hand_order": hand_order, "loop": asdict(loop),
                 "seconds": round(training_s, 1), "preparation_seconds": round(prepared_s, 1), "threads": threads,

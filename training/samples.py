@@ -39,8 +39,8 @@ class Sample:
     camera: CameraInfo
     depth: np.ndarray          # (H, W) float32 metres, before the step
     mask: np.ndarray           # (H, W) bool
-    after_depth: np.ndarray    # the observation after the step
-    after_mask: np.ndarray
+    after_depth: np.ndarray | None   # the observation after the step (None: relabelled, never observed)
+    after_mask: np.ndarray | None
     instruction: str
     rotation_deg: float        # the cloth's pose (training.demos.Demonstration)
     subtask: str               # the sub-task the instruction names (tasks.instructions)
@@ -50,6 +50,7 @@ class Sample:
     completes: bool            # the step completes its sub-task
     particles: np.ndarray      # (N, 3) the true cloth before the step (to check which vertex a pick takes)
     grasped_vertex: np.ndarray  # (2,) the oracle's vertices
+    relabelled: bool = False    # another seen sub-task's oracle action from this state (relabelled_samples)
 
 
 def is_validation(instance: int, every: int = VALIDATION_EVERY) -> bool:
@@ -63,11 +64,61 @@ def samples_of(demo: Demonstration) -> list[Sample]:
             for t in demo.policy_steps()]
 
 
-def split_samples(demos: Iterable[Demonstration], every: int = VALIDATION_EVERY) -> tuple[list[Sample], list[Sample]]:
-    """(training, validation) samples, every `every`-th instance held out, so no cloth is in both."""
+def relabelled_samples(demo: Demonstration) -> list[Sample]:
+    """The demonstration's states labelled with what the oracle would do for other seen sub-tasks.
+
+    A state before step k of sub-task S is also the state before step k of every seen sub-task S' whose
+    first k steps are S's and that the episode has not done yet: the two triangles that start with the same
+    diagonal fold, any other half-fold direction from the flat cloth, another corner still to fold. Without
+    these, one image shows one answer, and a network can learn the second triangle fold from the image alone
+    (it did: the shipped `ours` picked the same corner whichever the sentence named in 77 % of such states).
+    One sample per distinct action, labelled by the oracle's own rule (tasks.env.scripted_pick_place) on the
+    demonstration's particles, read with one seen phrasing of S' (drawn by a generator seeded by the
+    instance and step). Only seen sub-tasks and seen phrasings, so no evaluated split leaks in; there is no
+    observation after a relabelled step, so the success classifier never sees one."""
+    from tasks.cloth import ClothMesh
+    from tasks.env import scripted_pick_place
+    from tasks.families import get_family
+    from tasks.instructions import instructions_for
+
+    family = get_family(demo.family)
+    outline = ClothMesh(family.cloth_kind, demo.rest_positions, demo.triangles, demo.keypoints, 0.0).outline_vertices()
+    out = []
+    for t in demo.policy_steps():
+        current = family.subtasks[demo.subtask[t]]
+        k = sum(name == current.id for name in demo.subtask[:t])
+        started = set(demo.subtask[:t]) | {current.id}
+        actions = {current.steps[k]}
+        for other in sorted(family.subtasks.values(), key=lambda s: s.id):
+            if (other.role != "seen" or other.id in started or other.two_handed != current.two_handed
+                    or len(other.steps) <= k or other.steps[:k] != current.steps[:k] or other.steps[k] in actions):
+                continue
+            actions.add(other.steps[k])
+            keypoints = {name: demo.particles[t][index].astype(np.float64) for name, index in demo.keypoints.items()}
+            pick, place = np.full((2, 3), np.nan), np.full((2, 3), np.nan)
+            vertex = np.full(2, -1, dtype=np.int32)
+            for hand, move in enumerate(other.steps[k]):
+                action = scripted_pick_place(keypoints, move, demo.keypoints[move.target] in outline)
+                pick[hand], place[hand], vertex[hand] = action.pick, action.place, demo.keypoints[move.pick]
+            phrasings = instructions_for(demo.family, other.id, "seen")
+            rng = np.random.default_rng([demo.instance, t, len(out)])
+            out.append(Sample(demo.family, demo.instance, t, demo.camera, demo.depth_m[t], demo.mask[t], None, None,
+                              phrasings[int(rng.integers(len(phrasings)))].text, demo.rotation_deg, other.id,
+                              demo.camera.world_to_pixel(pick), demo.camera.world_to_pixel(place),
+                              len(other.steps[k]) == 2, k == len(other.steps) - 1, demo.particles[t], vertex, relabelled=True))
+    return out
+
+
+def split_samples(demos: Iterable[Demonstration], every: int = VALIDATION_EVERY,
+                  relabel: bool = False) -> tuple[list[Sample], list[Sample]]:
+    """(training, validation) samples, every `every`-th instance held out, so no cloth is in both; with
+    `relabel`, the training samples also hold `relabelled_samples` (validation stays the oracle's own steps)."""
     train, validation = [], []
     for demo in demos:
-        (validation if is_validation(demo.instance, every) else train).extend(samples_of(demo))
+        if is_validation(demo.instance, every):
+            validation.extend(samples_of(demo))
+        else:
+            train.extend(samples_of(demo) + (relabelled_samples(demo) if relabel else []))
     if not train or not validation:
         raise ValueError(f"{len(train)} training and {len(validation)} validation samples: every {every}th "
                          f"instance is held out, so each family needs at least {every} demonstrations")
