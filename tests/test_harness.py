@@ -293,6 +293,47 @@ def test_dead_worker_is_replaced_retried_once_and_recorded(random_run: Path, tmp
     assert row["failed_episodes"] == 1 and row["failure_reasons"] == {"worker died twice": 1}
 
 
+def test_a_task_submitted_to_a_pool_that_just_broke_waits_for_the_new_pool(monkeypatch) -> None:
+    """The race CI once met: a worker dies after the last result was read, and the next submit finds the
+    pool broken. That task never ran, so it must reach the replacement pool, not crash the run."""
+    from concurrent.futures import Future
+    from concurrent.futures.process import BrokenProcessPool
+
+    from benchmark.run import executors
+
+    class BrokenPool:
+        def __init__(self, running: list[Future]):
+            self.running = running
+
+        def submit(self, fn, task):
+            raise BrokenProcessPool("a child process terminated abruptly")
+
+        def shutdown(self, wait: bool, cancel_futures: bool) -> None:
+            pass
+
+    class WorkingPool(BrokenPool):
+        def submit(self, fn, task):
+            future = Future()
+            future.set_result(f"ran {task}")
+            return future
+
+    died = Future()
+    died.set_exception(BrokenProcessPool("a child process terminated abruptly"))
+    executor = executors.ProcessExecutor.__new__(executors.ProcessExecutor)
+    executor.capacity, executor._waiting = 2, []
+    executor._futures, executor._pool = {died: "in flight"}, BrokenPool([died])
+    monkeypatch.setattr(executor, "_new_pool", lambda: WorkingPool([]))
+    executor.submit("next")                                  # meets the broken pool
+    assert executor.in_flight() == 2
+    outcomes = executor.next_done()                          # the broken pool's task reports the death
+    assert [(task, type(result).__name__) for task, result in outcomes] == [("in flight", "WorkerDied")]
+    assert executor.in_flight() == 1 and executor.next_done() == [("next", "ran next")]
+    # With nothing left in the broken pool, a waiting task still gets a new one.
+    executor._pool = BrokenPool([])
+    executor.submit("last")
+    assert executor.next_done() == [("last", "ran last")]
+
+
 # ---------------------------------------------------------------------------------------------------
 # Bad input: exit code 2, the accepted values in the message, no traceback
 # ---------------------------------------------------------------------------------------------------

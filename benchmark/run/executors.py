@@ -149,6 +149,7 @@ class ProcessExecutor:
         self.capacity = workers
         self._initargs = (policy_name, checkpoint, custom, options)
         self._futures: dict[Any, Task] = {}
+        self._waiting: list[Task] = []   # submitted after the pool broke, before next_done saw it: not yet run
         self._pool = self._new_pool()
         self._check_startup()
 
@@ -174,15 +175,31 @@ class ProcessExecutor:
                                    initializer=_init_worker, initargs=self._initargs)
 
     def submit(self, task: Task) -> None:
-        self._futures[self._pool.submit(execute_task, task)] = task
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            self._futures[self._pool.submit(execute_task, task)] = task
+        except BrokenProcessPool:
+            # A worker died after the last result was read: the broken pool's own tasks report it from
+            # next_done, which replaces the pool; this task never ran, so it waits for the new one.
+            self._waiting.append(task)
 
     def in_flight(self) -> int:
-        return len(self._futures)
+        return len(self._futures) + len(self._waiting)
+
+    def _replace_pool(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        self._pool = self._new_pool()
+        waiting, self._waiting = self._waiting, []
+        for task in waiting:
+            self.submit(task)
 
     def next_done(self) -> list[tuple[Task, Any]]:
         from concurrent.futures import FIRST_COMPLETED, wait
         from concurrent.futures.process import BrokenProcessPool
 
+        if not self._futures:    # only tasks that met a broken pool are left: give them a new one
+            self._replace_pool()
         done, _ = wait(self._futures, return_when=FIRST_COMPLETED)
         future = next(iter(done))
         task = self._futures.pop(future)
@@ -195,8 +212,7 @@ class ProcessExecutor:
                 finished = other.done() and not other.cancelled() and other.exception() is None
                 outcomes.append((other_task, other.result() if finished else WorkerDied()))
             self._futures.clear()
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = self._new_pool()
+            self._replace_pool()
             return outcomes
 
     def close(self) -> None:
