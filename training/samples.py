@@ -89,12 +89,12 @@ def relabelled_samples(demo: Demonstration) -> list[Sample]:
         k = sum(name == current.id for name in demo.subtask[:t])
         started = set(demo.subtask[:t]) | {current.id}
         actions = {current.steps[k]}
+        keypoints = {name: demo.particles[t][index].astype(np.float64) for name, index in demo.keypoints.items()}
         for other in sorted(family.subtasks.values(), key=lambda s: s.id):
             if (other.role != "seen" or other.id in started or other.two_handed != current.two_handed
                     or len(other.steps) <= k or other.steps[:k] != current.steps[:k] or other.steps[k] in actions):
                 continue
             actions.add(other.steps[k])
-            keypoints = {name: demo.particles[t][index].astype(np.float64) for name, index in demo.keypoints.items()}
             pick, place = np.full((2, 3), np.nan), np.full((2, 3), np.nan)
             vertex = np.full(2, -1, dtype=np.int32)
             for hand, move in enumerate(other.steps[k]):
