@@ -342,6 +342,10 @@ def test_a_fine_tuning_trains_only_the_last_blocks_and_the_heads(demos: Path, ch
     payload = read_checkpoint(heads)
     assert payload["config"]["place_given_pick"] is False and "place_head.out.1.weight" not in payload["state_dict"]
     assert all(torch.equal(before[k], payload["state_dict"][k]) for k in before if k.startswith("encoder.blocks."))
+    # A fine-tuning of that fine-tuning records the whole chain.
+    again = train_ours(str(demos), str(tmp_path / "again.pt"), use_graph=False, epochs=1, variants=1, batch_size=8,
+                       threads=1, holdout_every=3, init=str(heads), train_blocks=0, quiet=True)
+    assert again["init"]["sha256"] == file_sha256(heads) and again["init"]["init"]["sha256"] == file_sha256(checkpoint)
 
 
 def test_a_fine_tuning_refuses_what_it_cannot_start_from(demos: Path, checkpoint: Path, tmp_path: Path, capsys) -> None:

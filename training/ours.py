@@ -404,8 +404,10 @@ def _init_record(path: str) -> dict[str, Any]:
     from policies.learned.ours.modeling import read_checkpoint
 
     metadata = read_checkpoint(path)["metadata"]
+    # A fine-tuning of a fine-tuning keeps the whole chain back to the training from nothing.
     return {"checkpoint": Path(path).name, "sha256": file_sha256(path), "dataset_hash": metadata.get("dataset_hash"),
-            "cpu": metadata.get("cpu"), "command": metadata.get("command")}
+            "cpu": metadata.get("cpu"), "command": metadata.get("command"),
+            **({"init": metadata["init"]} if metadata.get("init") else {})}
 
 
 def _simulator_of(path: Path) -> str:
