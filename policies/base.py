@@ -53,6 +53,11 @@ class PolicyInfo:
     demos: int | None = None            # demonstrations per family the checkpoint was trained on
     text_encoder: str | None = None     # the language encoder, e.g. "clip-rn50" or "all-minilm-l6-v2"
     image_size: int | None = None       # the depth image size the network takes; None: the observation's
+    # A learned policy's parts as its checkpoint measured them on held-out demonstrations (None: no such
+    # part): {"accuracy", "examples"} for the success classifier, {"precision", "recall", "graphs",
+    # "edges"} for the frozen edge GNN.
+    success_classifier: dict | None = None
+    edge_gnn: dict | None = None
 
 
 class Policy:

@@ -266,6 +266,24 @@ def test_training_is_deterministic_and_the_checkpoint_says_what_it_was_trained_o
     assert meta["loop"]["bf16"] is uses_bf16("auto")     # float32 where this CPU would emulate bf16
 
 
+def test_a_graph_policy_records_its_edge_gnn_and_classifier_for_the_report(demos: Path, tmp_path: Path) -> None:
+    from policies.registry import load_policy
+    from training.edge_gnn import train_edge_gnn
+    from training.ours import train_ours
+
+    gnn = train_edge_gnn(demos, tmp_path / "edge_gnn.pt", epochs=1, nodes=100, threads=1, quiet=True, layers=2)
+    meta = train_ours(str(demos), str(tmp_path / "ours.pt"), use_graph=True, gnn_path=str(tmp_path / "edge_gnn.pt"),
+                      epochs=1, variants=1, batch_size=8, threads=1, holdout_every=3, quiet=True)
+    # The frozen GNN is measured on the demonstrations it held out itself, so its training's figures recur.
+    record = meta["gnn_validation"]
+    assert record["precision"] == pytest.approx(gnn["val_precision"]) and record["recall"] == pytest.approx(gnn["val_recall"])
+    assert record["graphs"] == gnn["val_graphs"] and record["dataset_hash"] == gnn["dataset_hash"]
+    info = load_policy("ours", str(tmp_path / "ours.pt")).info()
+    assert info.edge_gnn == {k: record[k] for k in ("precision", "recall", "graphs", "edges")}
+    assert info.success_classifier == {"accuracy": pytest.approx(meta["validation"]["success_accuracy"]),
+                                       "examples": meta["validation"]["success_examples"]}
+
+
 def test_precision_auto_takes_bf16_only_where_the_cpu_computes_it() -> None:
     assert native_bf16(frozenset({"avx2", "fma", "avx512f", "avx512_bf16"}))
     assert native_bf16(frozenset({"amx_bf16", "amx_tile"})) and native_bf16(frozenset({"asimd", "bf16"}))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import random
+import re
 import subprocess
 import sys
 from dataclasses import fields
@@ -137,7 +138,8 @@ def _write_runs(root: Path, with_capacity: bool = True) -> list[Path]:
     ours = make_summary(policy="ours", checkpoint="ckpt/ours-100.pt", demos=100, config_hash="abc123",
                         command="bench run --policy ours --demos 100", episodes=_random_episodes(rng, FAMILIES, SPLITS, 0.7),
                         capacity=_capacity() if with_capacity else None, text_encoder="all-MiniLM-L6-v2",
-                        image_size=(128, 128), **common)
+                        image_size=(128, 128), success_classifier={"accuracy": 0.95, "examples": 180},
+                        edge_gnn={"precision": 0.994, "recall": 0.871, "graphs": 180, "edges": 124094}, **common)
     oracle = make_summary(policy="oracle", config_hash="def456", command="bench run --policy oracle",
                           episodes=_random_episodes(rng, ("corner", "triangle"), ("seen",), 1.0), **common)
     return [write_summary(root / "ours-100", ours).parent, write_summary(root / "oracle", oracle).parent]
@@ -158,7 +160,7 @@ def test_build_reports_writes_all_files(tmp_path: Path) -> None:
     counts = {family: {split: 10 + i for i, split in enumerate(SPLITS)} for family in FAMILIES}
     written = build_reports(run_dirs, out, REPORT_COMMAND, instruction_counts=counts)
 
-    expected = {f"table{i}.{ext}" for i in (1, 2, 3) for ext in ("md", "tex")}
+    expected = {f"{name}.{ext}" for name in ("table1", "table2", "table3", "components") for ext in ("md", "tex")}
     expected |= {"README.md", "success_by_family.png", "latency_vs_flops.png", "index.html"}
     assert {p.name for p in written} == expected
     assert all(p.is_file() and p.stat().st_size > 0 for p in written)
@@ -202,6 +204,31 @@ def test_build_reports_writes_all_files(tmp_path: Path) -> None:
     assert table2.strip() in readme and table1.strip() in readme and table3.strip() in readme
     assert "## Differences from the paper" in readme
     assert "all-MiniLM-L6-v2" in readme and "128x128" in readme
+
+
+def test_the_learned_components_table_shows_what_the_summaries_record(tmp_path: Path) -> None:
+    run_dirs = _write_runs(tmp_path / "runs")
+    build_reports(run_dirs, tmp_path / "out", REPORT_COMMAND, instruction_counts={})
+    components = (tmp_path / "out" / "components.md").read_text()
+    # 171 of 180 correct: Wilson 95% interval 90.8-97.3 %; the oracle run has no such parts and no row.
+    assert "| R1 | ours | 95.0 [90.8, 97.3] | 180 | 99.4 | 87.1 | 180 / 124094 |" in components
+    assert "| R2 |" not in components
+    assert components.strip() in (tmp_path / "out" / "README.md").read_text()
+
+
+@pytest.mark.parametrize("part, value, message", [
+    ("success_classifier", {"accuracy": 1.5, "examples": 10}, "success_classifier.accuracy"),
+    ("success_classifier", {"accuracy": 0.5}, "missing key 'success_classifier.examples'"),
+    ("edge_gnn", {"precision": 0.9, "recall": 0.8, "graphs": -1, "edges": 3}, "edge_gnn.graphs"),
+    ("edge_gnn", [0.9, 0.8], "edge_gnn"),
+])
+def test_a_malformed_learned_component_names_its_key(tmp_path: Path, part: str, value, message: str) -> None:
+    path = _write_runs(tmp_path)[0] / "summary.json"
+    summary = json.loads(path.read_text())
+    summary[part] = value
+    path.write_text(json.dumps(summary))
+    with pytest.raises(SummaryError, match=re.escape(message)):
+        load_summary(path)
 
 
 def test_build_reports_without_capacity(tmp_path: Path) -> None:

@@ -340,23 +340,30 @@ def evaluate_edge_gnn(checkpoint: str | os.PathLike, data_dir: str | os.PathLike
                       ) -> dict[str, Any]:
     """Edge precision and recall (probability 0.5) of a checkpoint on the held-out demonstrations of
     `data_dir`, labelled as it was trained; also negative_recall, accuracy, and whether the data is its own."""
-    import torch
-
     from policies.shared.edge_gnn import load_edge_gnn
 
     checkpoint = Path(checkpoint)
     model = load_edge_gnn(checkpoint)
-    labels = str(model.metadata.get("labels", "surface"))
+    metrics = held_out_edge_metrics(model, data_dir, checkpoint.parent, checkpoint.stem, threads)
+    return {**metrics, "trained_on_this_data": metrics["dataset_hash"] == model.metadata.get("dataset_hash")}
+
+
+def held_out_edge_metrics(model, data_dir: str | os.PathLike, cache_dir: str | os.PathLike, stem: str,
+                          threads: int | None = None) -> dict[str, Any]:
+    """Edge precision, recall (probability 0.5), negative_recall and accuracy of an edge GNN `model` on the
+    held-out demonstrations of `data_dir` (is_validation), labelled as the model's metadata says it was
+    trained ("surface" where it says nothing); the graphs are cached in `cache_dir` under `stem`."""
+    import torch
+
+    labels = str(getattr(model, "metadata", {}).get("labels", "surface"))
     previous_threads = torch.get_num_threads()
     if threads:
         torch.set_num_threads(int(threads))
     try:
-        graphs, digest = graph_set(data_dir, checkpoint.parent, checkpoint.stem,
-                                   model.config["nodes"], labels, quiet=True)
+        graphs, digest = graph_set(data_dir, cache_dir, stem, model.config["nodes"], labels, quiet=True)
         metrics = _metrics(model, graphs, np.flatnonzero(graphs.validation))
     finally:
         torch.set_num_threads(previous_threads)
     return {"precision": metrics["precision"], "recall": metrics["recall"], "edges": metrics["edges"],
             "graphs": metrics["graphs"], "negative_recall": metrics["negative_recall"],
-            "accuracy": metrics["accuracy"], "dataset_hash": digest,
-            "trained_on_this_data": digest == model.metadata.get("dataset_hash")}
+            "accuracy": metrics["accuracy"], "labels": labels, "dataset_hash": digest}

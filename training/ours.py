@@ -354,6 +354,10 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     classifiers = train_classifiers(model, before, after, len(observed), seed=seed)
     metrics = {**evaluate_actions(model, validation_tensors, validation_samples, 1), **classifiers,
                "node_argmax": evaluate_actions(model, validation_tensors, validation_samples, 1, pick_offset=False)}
+    if gnn is not None:   # the frozen GNN's own held-out precision and recall, for the report
+        from training.edge_gnn import held_out_edge_metrics
+
+        gnn_validation = held_out_edge_metrics(gnn, data, out_path.parent, f"{out_path.stem}.gnn", threads)
     training_s = time.perf_counter() - started
     metadata = {"policy": "ours" if use_graph else "ours-nograph", "config_name": config_name,
                 "demos_per_family": min(per_family.values()), "demos": per_family, "dataset_hash": identity["dataset"],
@@ -364,7 +368,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 "hand_order": hand_order, "loop": asdict(loop),
                 "seconds": round(training_s, 1), "preparation_seconds": round(prepared_s, 1), "threads": threads,
                 "cpu": cpu_kind(), "command": command,
-                "gnn": identity["gnn"], "torch": str(torch.__version__),
+                "gnn": identity["gnn"], **({} if gnn is None else {"gnn_validation": gnn_validation}),
+                "torch": str(torch.__version__),
                 **({} if init is None else {"init": _init_record(init), "train_blocks": train_blocks})}
     save_checkpoint(out_path, model, metadata, half=True)
     plot_log(log, out_path.with_suffix(".png"), f"{metadata['policy']} ({config_name})")

@@ -25,6 +25,7 @@ from benchmark.report.tables import (
     demos_text,
     resolve_instruction_counts,
     rule_notes,
+    table_components,
     table_one,
     table_three,
     table_two,
@@ -158,6 +159,7 @@ def build_reports(
         "table1": [table_one(counts, counts_source)],
         "table2": table_two(runs),
         "table3": table_three(runs),
+        "components": table_components(runs),
     }
     markdown: dict[str, str] = {}
     for name, tables in table_sets.items():
@@ -210,7 +212,8 @@ def build_reports(
         "demonstration count (SoftGym, its own rule: context, not like for like).",
         "- Table II-i gives each cell's successes/episodes and Wilson 95% interval; II-b and II-c the same cells "
         "under the paper's final-state rule and the mask-IoU rule; II-d errors and failed episodes. Table I "
-        "counts instructions, Table III capacity per action.",
+        "counts instructions, Table III capacity per action; Learned components the success classifier's "
+        "accuracy and the edge GNN's precision and recall on held-out demonstrations.",
         "",
         *_runs_section(runs),
         "",
@@ -235,6 +238,13 @@ def build_reports(
         "",
         _sources_text(capacity_runs),
         "",
+        "## Learned components",
+        "",
+        markdown["components"],
+        produced,
+        "",
+        _sources_text([run for run in runs if run.summary.get("success_classifier") or run.summary.get("edge_gnn")]),
+        "",
         *figure_lines,
         "",
         *_differences_section(runs),
@@ -252,7 +262,8 @@ def _write_html(runs: list[Run], out_dir: Path, command: str, table_sets: dict, 
     from benchmark.report.html import write_index
     from benchmark.report.render import Table
 
-    sections = [("Table I", table_sets["table1"]), ("Table II", table_sets["table2"]), ("Table III", table_sets["table3"])]
+    sections = [("Table I", table_sets["table1"]), ("Table II", table_sets["table2"]), ("Table III", table_sets["table3"]),
+                ("Learned components", table_sets["components"])]
     validity = out_dir / "validity.json"
     if validity.is_file():   # written by `bench validate` into the same folder
         sections.append(("Validity", [Table.from_dict(t) for t in json.loads(validity.read_text())["tables"]]))

@@ -28,6 +28,10 @@ Top level (all keys required unless marked optional; extra keys are allowed and 
     throughput    obj        {"episodes_per_min": float, "actions_per_min": float, "wall_s": float}
     text_encoder  str|null   (optional) name of the language encoder the policy used
     image_size    int|[int, int]|null  (optional) observation image size in pixels (H, W)
+    success_classifier {"accuracy": float, "examples": int}|null  (optional) a learned policy's done
+                  classifier, as its checkpoint measured it on held-out demonstration states
+    edge_gnn      {"precision": float, "recall": float, "graphs": int, "edges": int}|null  (optional) the
+                  frozen edge GNN of a graph policy, on held-out demonstrations' visible graphs
 
 Row::
 
@@ -165,6 +169,8 @@ def make_summary(
     capacity: Any = None,
     text_encoder: str | None = None,
     image_size: int | tuple[int, int] | None = None,
+    success_classifier: Mapping[str, Any] | None = None,
+    edge_gnn: Mapping[str, Any] | None = None,
     known_failure_reasons: Iterable[str] = (),
     rules: Mapping[str, Mapping[str, Any]] | None = None,
     policy_options: Mapping[str, Any] | None = None,
@@ -193,6 +199,10 @@ def make_summary(
         summary["text_encoder"] = text_encoder
     if image_size is not None:
         summary["image_size"] = list(image_size) if isinstance(image_size, tuple) else image_size
+    if success_classifier is not None:
+        summary["success_classifier"] = dict(success_classifier)
+    if edge_gnn is not None:
+        summary["edge_gnn"] = dict(edge_gnn)
     validate_summary(summary, "<make_summary>")
     return summary
 
@@ -351,6 +361,18 @@ def validate_summary(summary: Any, source: str | Path) -> None:
             isinstance(image_size, (list, tuple)) and len(image_size) == 2 and all(is_int(v) and v > 0 for v in image_size)
         )
         c.check(ok, "image_size", "a positive integer or [height, width]", image_size)
+    for key, fractions, counts in (("success_classifier", ("accuracy",), ("examples",)),
+                                   ("edge_gnn", ("precision", "recall"), ("graphs", "edges"))):
+        part = summary.get(key)
+        if part is None:
+            continue
+        c.check(isinstance(part, Mapping), key, "an object or null", part)
+        for field in fractions:
+            value = c.get(part, field, f"{key}.")
+            c.check(_is_number(value) and 0 <= value <= 1, f"{key}.{field}", "a fraction in [0, 1]", value)
+        for field in counts:
+            value = c.get(part, field, f"{key}.")
+            c.check(is_int(value) and value >= 0, f"{key}.{field}", "an integer >= 0", value)
 
 
 def _summary_path(run_dir: str | Path) -> Path:

@@ -14,6 +14,7 @@ from typing import Union
 
 from benchmark.report.paper import PAPER_DEMOS, PAPER_TABLE_I, PAPER_TABLE_III, POLICY_TO_PAPER_METHOD, paper_success
 from benchmark.report.render import Table
+from benchmark.report.stats import wilson_interval
 from benchmark.report.summary import is_int
 from tasks.names import CUSTOM_SPLIT, EPISODE_SPLITS, FAMILY_IDS, SPLITS
 
@@ -368,3 +369,41 @@ def table_three(runs: list[Run]) -> list[Table]:
         ),
     ]
 
+
+
+def _fraction_with_interval(fraction: float, n: int) -> str:
+    low, high = wilson_interval(round(fraction * n), n)
+    return f"{_pct(fraction)} [{_pct(low)}, {_pct(high)}]"
+
+
+def table_components(runs: list[Run]) -> list[Table]:
+    """The learned parts of each learned run's checkpoint: its success classifier's accuracy and its frozen
+    edge GNN's edge precision and recall, as measured on held-out demonstrations when it was trained."""
+    header = ["Run", "Policy", "Success classifier accuracy % [95% CI]", "Held-out states",
+              "Edge GNN precision %", "Edge GNN recall %", "Held-out graphs / edges"]
+    rows = []
+    for run in runs:
+        classifier, gnn = run.summary.get("success_classifier"), run.summary.get("edge_gnn")
+        if classifier is None and gnn is None:
+            continue
+        rows.append([
+            run.run_id, run.policy,
+            NO_VALUE if classifier is None else _fraction_with_interval(classifier["accuracy"], classifier["examples"]),
+            NO_VALUE if classifier is None else str(classifier["examples"]),
+            NO_VALUE if gnn is None else _pct(gnn["precision"]),
+            NO_VALUE if gnn is None else _pct(gnn["recall"]),
+            NO_VALUE if gnn is None else f"{gnn['graphs']} / {gnn['edges']}"])
+    notes = [
+        "Measured by `bench train` when the checkpoint was written, on the demonstrations it held out (every "
+        "10th instance of each family), and carried into the run's summary by the policy; the checkpoint's "
+        "record beside it (`<checkpoint>.json`) names the training command.",
+        "Success classifier: does the instruction's fold succeed after this step, from the language, depth and "
+        "(ours) graph head tokens, trained after the rest with it frozen; accuracy over the held-out states "
+        "before and after each demonstrated step.",
+        "Edge GNN: an edge is positive when its two nodes lie within the edge radius on the flat cloth "
+        "(training.edge_gnn); precision and recall at probability 0.5 over every candidate edge of the "
+        "held-out visible graphs. `ours-nograph` has no graph, hence no GNN.",
+    ]
+    if not rows:
+        notes.append("No run in this report is of a learned policy whose checkpoint records these.")
+    return [Table("Learned components: success classifier and edge GNN", header, rows, notes, wide=True)]

@@ -53,7 +53,8 @@ def run_summary(prepared: Any, records: list[dict], invocations: list[dict], std
         config_hash=prepared.config_hash, versions=prepared.versions, command=options.command,
         episodes=scored(records), capacity=_capacity(prepared, stderr), throughput=throughput(invocations),
         text_encoder=info.text_encoder,
-        image_size=SceneConfig().image_size if info.image_size is None else info.image_size)
+        image_size=SceneConfig().image_size if info.image_size is None else info.image_size,
+        success_classifier=info.success_classifier, edge_gnn=info.edge_gnn)
     return summary, write_summary(prepared.run_dir, summary)
 
 

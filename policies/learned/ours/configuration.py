@@ -124,8 +124,16 @@ class OursPolicy(Policy):
         if self._runtime is None:
             return PolicyInfo()
         meta = self._runtime.metadata
+        validation = meta.get("validation") or {}
+        classifier = None
+        if validation.get("success_accuracy") is not None:
+            classifier = {"accuracy": float(validation["success_accuracy"]),
+                          "examples": int(validation.get("success_examples") or 0)}
+        gnn = meta.get("gnn_validation")
+        edge_gnn = None if not gnn else {k: gnn[k] for k in ("precision", "recall", "graphs", "edges")}
         return PolicyInfo(demos=meta.get("demos_per_family"), text_encoder=meta.get("text_encoder_name"),
-                          image_size=self._runtime.config.image_size)
+                          image_size=self._runtime.config.image_size, success_classifier=classifier,
+                          edge_gnn=edge_gnn)
 
     def torch_module(self):
         return None if self._runtime is None else self._runtime.model
