@@ -253,6 +253,38 @@ def test_sigkill_then_resume_gives_every_episode_once(random_run: Path, tmp_path
     assert summary(out)["throughput"]["wall_s"] >= sum(wall for _, wall in invocations) - 1e-6
 
 
+def _alive(pid: int) -> bool:
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return False
+    return "\nState:\tZ" not in status   # a zombie has exited; only its parent's reaping is left
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads the process tree from Linux's /proc")
+def test_the_workers_of_a_killed_run_stop_with_it(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    command = [sys.executable, "-m", "benchmark.cli", "run", "--policy", "random", *SMALL, "--instances", "3",
+               "--workers", "2", "--quiet", "--out", str(out)]
+    process = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        _wait_for_a_row(out, "episodes", process)
+        assert process.poll() is None, f"the run ended before it could be killed: {process.stderr.read()!r}"
+        children = Path(f"/proc/{process.pid}/task/{process.pid}/children").read_text().split()
+        workers = [int(pid) for pid in children if "spawn_main" in Path(f"/proc/{pid}/cmdline").read_text()]
+        assert workers, f"no worker processes under {process.pid}: {children}"
+        process.send_signal(signal.SIGKILL)
+        process.wait(timeout=30)
+        deadline = time.monotonic() + 5   # a worker polls its parent every second
+        while time.monotonic() < deadline and any(_alive(pid) for pid in workers):
+            time.sleep(0.2)
+        assert not any(_alive(pid) for pid in workers)
+    finally:
+        if process.poll() is None:
+            process.kill()
+
+
 def test_different_config_is_refused(oracle_run: Path, capsys) -> None:
     assert bench("run", "--policy", "oracle", *SMALL, "--instances", 1, "--seed", 7, "--out", oracle_run) == 2
     error = capsys.readouterr().err

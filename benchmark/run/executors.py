@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
+import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,8 +68,23 @@ def pin_threads() -> None:
 PolicyOptions = tuple[tuple[str, str], ...]   # --policy-arg KEY=VALUE pairs, hashable for the worker key
 
 
+def exit_with_parent(poll_s: float = 1.0) -> None:
+    """Ends this worker process within `poll_s` of its parent's death. A `bench run` killed by SIGTERM or
+    SIGKILL cannot shut its pool down, and its workers would otherwise finish (and lose) the episodes they
+    hold, taking the cores a resumed run needs."""
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def _init_worker(policy_name: str, checkpoint: str | None, custom: tuple[Instruction, ...] | None,
                  options: PolicyOptions = ()) -> None:
+    exit_with_parent()
     pin_threads()
     _WORKER.clear()
     _WORKER["key"] = (policy_name, checkpoint, custom, options)
