@@ -229,20 +229,28 @@ def _wait_for_a_row(run_dir: Path, table: str, process: subprocess.Popen, timeou
         time.sleep(0.05)
 
 
-@pytest.mark.slow
-def test_sigkill_then_resume_gives_every_episode_once(random_run: Path, tmp_path: Path) -> None:
-    out = tmp_path / "run"
-    command = [sys.executable, "-m", "benchmark.cli", "run", "--policy", "random", *SMALL, "--instances", "2",
-               "--workers", "1", "--quiet", "--out", str(out)]
+def _kill_after_the_first_episode(out: Path, instances: int, workers: int, before_kill=lambda pid: None):
+    """Starts a random-policy run into `out` and SIGKILLs it once it has stored an episode; returns what
+    `before_kill(pid)` returned, called just before the kill."""
+    command = [sys.executable, "-m", "benchmark.cli", "run", "--policy", "random", *SMALL, "--instances",
+               str(instances), "--workers", str(workers), "--quiet", "--out", str(out)]
     process = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         _wait_for_a_row(out, "episodes", process)
         assert process.poll() is None, f"the run ended before it could be killed: {process.stderr.read()!r}"
+        seen = before_kill(process.pid)
         process.send_signal(signal.SIGKILL)
         process.wait(timeout=30)
+        return seen
     finally:
         if process.poll() is None:
             process.kill()
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_gives_every_episode_once(random_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    _kill_after_the_first_episode(out, instances=2, workers=1)
     assert len(stored(out)) == 1
     assert bench("run", "--policy", "random", *SMALL, "--instances", 2, "--workers", 1, "--quiet", "--out", out) == 0
     assert comparable(out) == comparable(random_run)
@@ -264,25 +272,16 @@ def _alive(pid: int) -> bool:
 @pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads the process tree from Linux's /proc")
 def test_the_workers_of_a_killed_run_stop_with_it(tmp_path: Path) -> None:
-    out = tmp_path / "run"
-    command = [sys.executable, "-m", "benchmark.cli", "run", "--policy", "random", *SMALL, "--instances", "3",
-               "--workers", "2", "--quiet", "--out", str(out)]
-    process = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        _wait_for_a_row(out, "episodes", process)
-        assert process.poll() is None, f"the run ended before it could be killed: {process.stderr.read()!r}"
-        children = Path(f"/proc/{process.pid}/task/{process.pid}/children").read_text().split()
-        workers = [int(pid) for pid in children if "spawn_main" in Path(f"/proc/{pid}/cmdline").read_text()]
-        assert workers, f"no worker processes under {process.pid}: {children}"
-        process.send_signal(signal.SIGKILL)
-        process.wait(timeout=30)
-        deadline = time.monotonic() + 5   # a worker polls its parent every second
-        while time.monotonic() < deadline and any(_alive(pid) for pid in workers):
-            time.sleep(0.2)
-        assert not any(_alive(pid) for pid in workers)
-    finally:
-        if process.poll() is None:
-            process.kill()
+    def workers_of(pid: int) -> list[int]:
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+        return [int(child) for child in children if "spawn_main" in Path(f"/proc/{child}/cmdline").read_text()]
+
+    workers = _kill_after_the_first_episode(tmp_path / "run", instances=3, workers=2, before_kill=workers_of)
+    assert workers, "the run had no worker processes"
+    deadline = time.monotonic() + 5   # a worker polls its parent every second
+    while time.monotonic() < deadline and any(_alive(pid) for pid in workers):
+        time.sleep(0.2)
+    assert not any(_alive(pid) for pid in workers)
 
 
 def test_different_config_is_refused(oracle_run: Path, capsys) -> None:
