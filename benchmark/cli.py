@@ -181,6 +181,9 @@ def _parser() -> argparse.ArgumentParser:
     trainer.add_argument("--relabel", action="store_true",
                          help="also train on each demonstrated state labelled with the other seen sub-tasks it admits "
                               "(the oracle's action for them, from the recorded particles; training.samples)")
+    trainer.add_argument("--reworded", type=float, default=0.0, metavar="FRACTION",
+                         help="reword this fraction of the paraphrased views' instructions (an opening, a closing, "
+                              "dropped articles, another joiner; training.rewording; default 0)")
     trainer.add_argument("--quiet", action="store_true", help="no progress bar")
 
     predict = commands.add_parser("predict", help="one action of a policy for a depth image from a top-down camera, "
@@ -446,7 +449,8 @@ def _train(args: argparse.Namespace, command: str) -> int:
                                 demos=args.demos, holdout_every=args.holdout_every, paraphrase=args.paraphrase,
                                 rotation=args.rotation, hand_order=args.hand_order,
                                 place_given_pick=args.place_given_pick, precision=args.precision,
-                                init=args.init, train_blocks=args.train_blocks, relabel=args.relabel, quiet=args.quiet, command=command)
+                                init=args.init, train_blocks=args.train_blocks, relabel=args.relabel,
+                                reworded=args.reworded, quiet=args.quiet, command=command)
     except (DemoFileError, FileNotFoundError, ValueError) as error:
         raise UsageError(str(error)) from None
     except TrainingInterrupted as error:

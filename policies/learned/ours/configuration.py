@@ -126,9 +126,10 @@ class OursPolicy(Policy):
         meta = self._runtime.metadata
         validation = meta.get("validation") or {}
         classifier = None
-        if validation.get("success_accuracy") is not None:
+        # An accuracy without its count of examples has no interval, so the report leaves it out.
+        if validation.get("success_accuracy") is not None and validation.get("success_examples"):
             classifier = {"accuracy": float(validation["success_accuracy"]),
-                          "examples": int(validation.get("success_examples") or 0)}
+                          "examples": int(validation["success_examples"])}
         gnn = meta.get("gnn_validation")
         edge_gnn = None if not gnn else {k: gnn[k] for k in ("precision", "recall", "graphs", "edges")}
         return PolicyInfo(demos=meta.get("demos_per_family"), text_encoder=meta.get("text_encoder_name"),

@@ -1,0 +1,70 @@
+"""Rewording noise (training.rewording): seeded, keeps what to fold, and adds nothing of the unseen split."""
+from __future__ import annotations
+
+import re
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from tasks.instructions import instruction_set, instructions_for
+from tasks.names import FAMILY_IDS
+from training.ours import paraphrases
+from training.rewording import CLOSINGS, JOINERS, OPENINGS, reword
+
+
+def _words(text: str) -> list[str]:
+    return re.findall(r"[a-z0-9'-]+", text.lower())
+
+
+def _vocabulary(split: str) -> set[str]:
+    return {w for family in FAMILY_IDS for i in instruction_set(family, split) for w in _words(i.text)}
+
+
+def _rng(seed: int) -> np.random.Generator:
+    return np.random.Generator(np.random.PCG64(seed))
+
+
+def test_rewording_is_seeded_and_changes_sentences() -> None:
+    texts = [i.text for i in instruction_set("triangle", "seen")]
+    first = [reword(t, _rng(3)) for t in texts]
+    assert first == [reword(t, _rng(3)) for t in texts]
+    assert [reword(t, _rng(4)) for t in texts] != first
+    assert sum(r != t for r, t in zip(first, texts)) > len(texts) // 2
+
+
+@pytest.mark.parametrize("family", FAMILY_IDS)
+def test_a_reworded_instruction_keeps_every_content_word_in_order(family: str) -> None:
+    rng = _rng(0)
+    for instruction in instruction_set(family, "seen"):
+        content = [w for w in _words(instruction.text) if w != "the"]
+        reworded = iter(_words(reword(instruction.text, rng)))
+        assert all(word in reworded for word in content), instruction.text   # a subsequence
+
+
+def test_rewording_adds_no_word_or_sentence_of_the_unseen_instructions() -> None:
+    seen, unseen = _vocabulary("seen") | _vocabulary("unseen-tasks"), _vocabulary("unseen-instructions")
+    added = {w for phrase in OPENINGS + CLOSINGS + JOINERS for w in _words(phrase)}
+    assert not added & (unseen - seen), "rewording must not borrow the unseen split's own words"
+    unseen_sentences = {" ".join(_words(i.text)) for family in FAMILY_IDS
+                        for i in instruction_set(family, "unseen-instructions")}
+    rng = _rng(1)
+    for family in FAMILY_IDS:
+        for instruction in instruction_set(family, "seen"):
+            for _ in range(4):
+                reworded = reword(instruction.text, rng)
+                assert " ".join(_words(reworded)) not in unseen_sentences
+                assert set(_words(reworded)) <= seen | added
+
+
+def test_paraphrases_reword_only_the_requested_share_of_augmented_views() -> None:
+    samples = [SimpleNamespace(family="corner", subtask="top_left", instruction=text)
+               for text in [i.text for i in instructions_for("corner", "top_left", "seen")][:20]]
+    plain = paraphrases(samples, 8, seed=0)
+    assert paraphrases(samples, 8, seed=0, reworded=0.0) == plain
+    noisy = paraphrases(samples, 8, seed=0, reworded=0.5)
+    assert noisy == paraphrases(samples, 8, seed=0, reworded=0.5)
+    seen = {i.text for i in instructions_for("corner", "top_left", "seen")}
+    assert all(views[0] == sample.instruction for views, sample in zip(noisy, samples))
+    reworded = [t for views in noisy for t in views[1:] if t not in seen]
+    assert 0.3 * 7 * len(samples) < len(reworded) < 0.6 * 7 * len(samples)
