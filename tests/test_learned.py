@@ -284,6 +284,22 @@ def test_a_graph_policy_records_its_edge_gnn_and_classifier_for_the_report(demos
                                        "examples": meta["validation"]["success_examples"]}
 
 
+def test_the_phrasing_probe_reads_held_out_states_with_each_splits_sentences(demos: Path, checkpoint: Path) -> None:
+    from tasks.instructions import instructions_for
+    from training.phrasing_probe import PHRASINGS_PER_SUBTASK, _rephrased, probe
+
+    _, held_out = split_samples(read_demonstrations(demo_path(demos, "corner")), every=3)
+    for split in ("seen", "unseen-instructions"):
+        rephrased = _rephrased(held_out, split)
+        for sample in held_out:
+            texts = [s.instruction for s in rephrased if s.step == sample.step and s.instance == sample.instance]
+            pool = {i.text for i in instructions_for("corner", sample.subtask, split)}
+            assert len(set(texts)) == min(len(pool), PHRASINGS_PER_SUBTASK) and set(texts) <= pool
+    rates = probe(str(checkpoint), str(demos), threads=1, holdout_every=3)
+    assert set(rates) == {"seen", "unseen-instructions"}
+    assert all(set(r) == {"corner", "half"} and all(0.0 <= v <= 1.0 for v in r.values()) for r in rates.values())
+
+
 def test_precision_auto_takes_bf16_only_where_the_cpu_computes_it() -> None:
     assert native_bf16(frozenset({"avx2", "fma", "avx512f", "avx512_bf16"}))
     assert native_bf16(frozenset({"amx_bf16", "amx_tile"})) and native_bf16(frozenset({"asimd", "bf16"}))
