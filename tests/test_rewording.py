@@ -68,3 +68,13 @@ def test_paraphrases_reword_only_the_requested_share_of_augmented_views() -> Non
     assert all(views[0] == sample.instruction for views, sample in zip(noisy, samples))
     reworded = [t for views in noisy for t in views[1:] if t not in seen]
     assert 0.3 * 7 * len(samples) < len(reworded) < 0.6 * 7 * len(samples)
+
+
+@pytest.mark.parametrize("options, message", [
+    ({"reworded": 1.5}, "--reworded is a fraction of the paraphrased views, between 0 and 1; got 1.5"),
+    ({"reworded": 0.5, "paraphrase": False}, "--reworded rewords the paraphrased views: leave out --no-paraphrase")])
+def test_a_bad_reworded_share_is_refused_before_any_work(options: dict, message: str, tmp_path) -> None:
+    from training.ours import train_ours
+
+    with pytest.raises(ValueError, match=re.escape(message)):
+        train_ours(str(tmp_path / "no-demos"), str(tmp_path / "ours.pt"), **options)

@@ -104,8 +104,8 @@ def build_tensors(samples: list[Sample], config: OursConfig, variants: int, seed
                   reworded: float = 0.0) -> Tensors:
     """Inputs and targets of every sample under `variants` augmentations (the first: none; `rotation`:
     training.samples.ROTATIONS); with `paraphrase`, each augmented variant also reads another seen phrasing
-    of its sub-task (a fraction `reworded` of them reworded); with `after`, the observations after each step instead (for the success classifier,
-    one variant)."""
+    of its sub-task (a fraction `reworded` of them reworded); with `after`, the observations after each step
+    instead (for the success classifier, one variant)."""
     from policies.shared.edge_gnn import graph_batch
 
     instructions = (paraphrases(samples, variants, seed, reworded) if paraphrase
