@@ -215,8 +215,7 @@ def _subtasks_in(family: str, split: str) -> list[str]:
 
 @lru_cache(maxsize=None)
 def _phrasings(family: str, split: str) -> tuple[_Phrasing, ...]:
-    seen_templates, unseen_templates = _TEMPLATES[family]
-    templates = unseen_templates if split == "unseen-instructions" else seen_templates
+    structures = templates(family, split)
     subtasks = _subtasks_in(family, split)
     per_subtask, remainder = divmod(TABLE_I_COUNTS[family][SPLITS.index(split)], len(subtasks))
     assert remainder == 0, "Table I counts divide evenly among the sub-tasks"
@@ -224,9 +223,9 @@ def _phrasings(family: str, split: str) -> tuple[_Phrasing, ...]:
     used: set[str] = set()
     for sub in subtasks:
         values = _SLOTS[family](sub)
-        for i, template in enumerate(templates):
+        for i, template in enumerate(structures):
             # Spread the sub-task's quota over the templates, earlier templates taking any remainder.
-            quota = per_subtask // len(templates) + (i < per_subtask % len(templates))
+            quota = per_subtask // len(structures) + (i < per_subtask % len(structures))
             taken = 0
             for text, slots in _candidates(template, values):
                 if taken == quota:
@@ -252,6 +251,28 @@ def instructions_for(family: str, subtask: str, split: str) -> tuple[Instruction
     _check(family, FAMILY_IDS, "family")
     _check(subtask, list(subtask_roles(family)), f"{family} sub-task")
     return tuple(i for i in instruction_set(family, split) if i.subtask == subtask)
+
+
+def template_of(family: str, split: str, text: str) -> str | None:
+    """The sentence structure (template, slots unfilled) that rendered `text` in that family and split,
+    or None when `text` is none of its phrasings (an instruction file's own, an oracle-only caption)."""
+    if split not in SPLITS:
+        return None
+    _check(family, FAMILY_IDS, "family")
+    return _templates_by_text(family, split).get(_normalise(text))
+
+
+@lru_cache(maxsize=None)
+def _templates_by_text(family: str, split: str) -> dict[str, str]:
+    return {_normalise(p.instruction.text): p.template for p in _phrasings(family, split)}
+
+
+def templates(family: str, split: str) -> tuple[str, ...]:
+    """The sentence structures of a family's phrasings in a split, in the order they are listed."""
+    _check(family, FAMILY_IDS, "family")
+    _check(split, SPLITS, "split")
+    seen_templates, unseen_templates = _TEMPLATES[family]
+    return unseen_templates if split == "unseen-instructions" else seen_templates
 
 
 def canonical_instruction(family: str, subtask: str) -> str:

@@ -13,6 +13,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -148,6 +149,13 @@ def test_oracle_scores_100_percent(oracle_run: Path) -> None:
     assert record["policy_seed"] == policy_seed(TaskSpec("corner", 0, "seen", "picker", 0))
     row, = summary(oracle_run)["rows"]
     assert (row["family"], row["split"], row["episodes"], row["successes"]) == ("corner", "seen", 1, 1)
+    # Every scored move is counted under the sentence structure of the instruction it was given.
+    from tasks.instructions import template_of
+    given = {a["step"]: a["instruction"] for a in record["actions"] if a["actor"] == "policy"}
+    structures = Counter(template_of("corner", "seen", given[m["step"]]) for m in record["move_scores"])
+    by_template = summary(oracle_run)["templates"]
+    assert {r["template"]: (r["moves"], r["passed"]) for r in by_template} == {t: (n, n) for t, n in structures.items()}
+    assert sum(structures.values()) == record["policy_steps"] and None not in structures
     gif, = (oracle_run / "videos").glob("*.gif")
     from PIL import Image
     assert Image.open(gif).n_frames == record["moves_planned"] + 1   # after reset and after every move

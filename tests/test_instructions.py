@@ -108,6 +108,17 @@ def test_unseen_instruction_templates_never_seen(family: str) -> None:
 
 
 @pytest.mark.parametrize("family", FAMILIES)
+def test_template_of_names_the_structure_that_rendered_each_sentence(family: str) -> None:
+    for split in SPLITS:
+        for phrasing in ins._phrasings(family, split):
+            text = phrasing.instruction.text
+            assert ins.template_of(family, split, f"  {text.upper()} ") == phrasing.template
+        assert {p.template for p in ins._phrasings(family, split)} == set(ins.templates(family, split))
+    assert ins.template_of(family, "seen", "Fold it somehow.") is None
+    assert ins.template_of(family, "custom", instruction_set(family, "seen")[0].text) is None
+
+
+@pytest.mark.parametrize("family", FAMILIES)
 def test_unseen_instructions_are_new_sentences_after_removing_synonyms(family: str) -> None:
     """Independent of the template bookkeeping: blank out every synonym the family uses and compare
     the sentences that remain. A literal 'Move' in an unseen template would equal a seen '{verb}'."""

@@ -22,6 +22,7 @@ from benchmark.report.summary import (
     load_summary,
     make_summary,
     summary_rows,
+    template_rows,
     write_summary,
 )
 from benchmark.report.stats import wilson_interval
@@ -322,3 +323,48 @@ def test_grasped_keypoints_names_the_part_a_hand_took() -> None:
     assert first == [{"vertex": left, "keypoint": "left_sleeve_tip", "distance_mm": 0.0}]
     assert second[0]["keypoint"] == "right_sleeve_tip" and 0.0 < second[0]["distance_mm"] < 40.0
     assert third == []
+
+
+# ------------------------------------------------------------------ moves by sentence structure
+
+
+def test_moves_are_counted_per_sentence_structure_and_tabled(tmp_path: Path) -> None:
+    take, place = "Take {corner} and lay it on {centre}.", "Place {corner} over {centre} of the {cloth}."
+    moves = ([{"family": "corner", "split": "unseen-instructions", "template": take, "success": s}
+              for s in (True, True, True, False)]
+             + [{"family": "corner", "split": "unseen-instructions", "template": place, "success": s}
+                for s in (True, False)])
+    rows = template_rows(moves)
+    assert [(r["template"], r["passed"], r["moves"]) for r in rows] == [(take, 3, 4), (place, 1, 2)]
+    assert rows[0]["ci95"] == pytest.approx(list(wilson_interval(3, 4)))
+    summary = make_summary(policy="ours", mode="arm", config_hash="c0ffee", versions={}, command="bench run",
+                           episodes=[_episode("corner", "unseen-instructions", True)], moves=moves,
+                           throughput={"episodes_per_min": 1.0, "actions_per_min": 1.0, "wall_s": 1.0})
+    run_dir = write_summary(tmp_path / "ours", summary).parent
+    build_reports([run_dir], tmp_path / "out", REPORT_COMMAND, instruction_counts={})
+    table2 = (tmp_path / "out" / "table2.md").read_text()
+    assert f"| unseen instructions | corner | {take} | 75.0 (3/4) |" in table2
+    assert f"| unseen instructions | corner | {place} | 50.0 (1/2) |" in table2
+    assert "\\{corner\\}" in (tmp_path / "out" / "table2.tex").read_text()
+
+
+def test_a_summary_without_move_counts_has_no_structure_table(tmp_path: Path) -> None:
+    build_reports(_write_runs(tmp_path / "runs"), tmp_path / "out", REPORT_COMMAND, instruction_counts={})
+    assert "Table II-t" not in (tmp_path / "out" / "table2.md").read_text()
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"passed": 5}, "templates[0].passed"),
+    ({"pass_rate": 0.1}, "templates[0].pass_rate"),
+    ({"split": "custom"}, "templates[0].split"),
+])
+def test_a_malformed_structure_row_names_its_key(tmp_path: Path, change: dict, message: str) -> None:
+    moves = [{"family": "corner", "split": "seen", "template": "{verb} {corner} to {centre}.", "success": True}] * 4
+    summary = make_summary(policy="ours", mode="arm", config_hash="c0ffee", versions={}, command="bench run",
+                           episodes=[_episode("corner", "seen", True)], moves=moves,
+                           throughput={"episodes_per_min": 1.0, "actions_per_min": 1.0, "wall_s": 1.0})
+    summary["templates"][0].update(change)
+    path = tmp_path / "summary.json"
+    path.write_text(json.dumps(summary))
+    with pytest.raises(SummaryError, match=re.escape(message)):
+        load_summary(path)

@@ -211,7 +211,8 @@ def build_reports(
         "column head. A \"paper:\" row follows ours only where the paper has a number for that method and "
         "demonstration count (SoftGym, its own rule: context, not like for like).",
         "- Table II-i gives each cell's successes/episodes and Wilson 95% interval; II-b and II-c the same cells "
-        "under the paper's final-state rule and the mask-IoU rule; II-d errors and failed episodes. Table I "
+        "under the paper's final-state rule and the mask-IoU rule; II-d errors and failed episodes; II-t the policy's "
+        "moves by the sentence structure of their instruction. Table I "
         "counts instructions, Table III capacity per action; Learned components the success classifier's "
         "accuracy and the edge GNN's precision and recall on held-out demonstrations.",
         "",

@@ -32,6 +32,8 @@ Top level (all keys required unless marked optional; extra keys are allowed and 
                   classifier, as its checkpoint measured it on held-out demonstration states
     edge_gnn      {"precision": float, "recall": float, "graphs": int, "edges": int}|null  (optional) the
                   frozen edge GNN of a graph policy, on held-out demonstrations' visible graphs
+    templates     [template_row]  (optional) the policy's moves grouped by the sentence structure of the
+                  instruction each was given; built by template_rows()
 
 Row::
 
@@ -52,6 +54,16 @@ Row::
     failed_episodes   int    episodes that ended with a failure reason (counted as non-successes)
     failure_reasons   {str: int}  number of episodes per failure reason
 
+Template row (one per family, split and sentence structure that a scored policy move was given)::
+
+    family            str    one of FAMILY_IDS
+    split             str    one of SPLITS (an instruction file's phrasings have no template)
+    template          str    tasks.instructions' template, its slots unfilled: "Take {corner} and lay it on {centre}."
+    moves             int    >= 1, policy moves scored by rules.success under an instruction of that structure
+    passed            int    those that pass it
+    pass_rate         float  passed / moves
+    ci95              [lo, hi]  Wilson 95% interval of pass_rate
+
 Rates are fractions in [0, 1]; tables print them as percentages.
 """
 
@@ -65,7 +77,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmark.report.stats import wilson_interval
-from tasks.names import EPISODE_SPLITS, FAMILY_IDS
+from tasks.names import EPISODE_SPLITS, FAMILY_IDS, SPLITS
 
 SCHEMA_VERSION = 2
 SUMMARY_FILENAME = "summary.json"
@@ -155,6 +167,27 @@ def summary_rows(episodes: Iterable[Mapping[str, Any]], known_failure_reasons: I
     return rows
 
 
+def template_rows(moves: Iterable[Mapping[str, Any]]) -> list[dict]:
+    """Aggregate scored policy moves (``family``, ``split``, ``template``, ``success``) into template rows,
+    ordered by family, split, then the first move seen under each template."""
+    cells: dict[tuple[str, str, str], list[bool]] = {}
+    for index, move in enumerate(moves):
+        family, split, template = move["family"], move["split"], move["template"]
+        if family not in FAMILY_IDS or split not in SPLITS or not isinstance(template, str):
+            raise ValueError(f"move {index}: needs a family of {FAMILY_IDS}, a split of {SPLITS} and a template "
+                             f"string; got {family!r}, {split!r}, {template!r}")
+        if not _is_bool(move["success"]):
+            raise ValueError(f"move {index}: 'success' must be a bool, got {move['success']!r}")
+        cells.setdefault((family, split, template), []).append(bool(move["success"]))
+    order = {(f, s): i for i, (f, s) in enumerate((f, s) for f in FAMILY_IDS for s in SPLITS)}
+    rows = []
+    for (family, split, template), passes in sorted(cells.items(), key=lambda kv: order[kv[0][:2]]):
+        passed, n = sum(passes), len(passes)
+        rows.append({"family": family, "split": split, "template": template, "moves": n, "passed": passed,
+                     "pass_rate": passed / n, "ci95": list(wilson_interval(passed, n))})
+    return rows
+
+
 def make_summary(
     *,
     policy: str,
@@ -175,6 +208,7 @@ def make_summary(
     rules: Mapping[str, Mapping[str, Any]] | None = None,
     policy_options: Mapping[str, Any] | None = None,
     privileged: bool = False,
+    moves: Iterable[Mapping[str, Any]] | None = None,
 ) -> dict:
     """Assemble a schema-1 summary dict from per-episode records (rows via :func:`summary_rows`)."""
     summary: dict[str, Any] = {
@@ -203,6 +237,8 @@ def make_summary(
         summary["success_classifier"] = dict(success_classifier)
     if edge_gnn is not None:
         summary["edge_gnn"] = dict(edge_gnn)
+    if moves is not None:
+        summary["templates"] = template_rows(moves)
     validate_summary(summary, "<make_summary>")
     return summary
 
@@ -373,6 +409,24 @@ def validate_summary(summary: Any, source: str | Path) -> None:
         for field in counts:
             value = c.get(part, field, f"{key}.")
             c.check(is_int(value) and value >= 0, f"{key}.{field}", "an integer >= 0", value)
+    by_template = summary.get("templates")
+    if by_template is not None:
+        c.check(isinstance(by_template, list), "templates", "a list", by_template)
+        for index, row in enumerate(by_template):
+            _check_template_row(c, row, f"templates[{index}].")
+
+
+def _check_template_row(c: _Checker, row: Any, prefix: str) -> None:
+    c.check(isinstance(row, Mapping), prefix.rstrip("."), "an object", row)
+    c.check(c.get(row, "family", prefix) in FAMILY_IDS, f"{prefix}family", f"one of {FAMILY_IDS}", row["family"])
+    c.check(c.get(row, "split", prefix) in SPLITS, f"{prefix}split", f"one of {SPLITS}", row["split"])
+    c.check(isinstance(c.get(row, "template", prefix), str), f"{prefix}template", "a string", row["template"])
+    moves, passed = c.get(row, "moves", prefix), c.get(row, "passed", prefix)
+    c.check(is_int(moves) and moves >= 1, f"{prefix}moves", "an integer >= 1", moves)
+    c.check(is_int(passed) and 0 <= passed <= moves, f"{prefix}passed", f"an integer in [0, {moves}]", passed)
+    rate = c.get(row, "pass_rate", prefix)
+    c.check(_is_number(rate) and abs(rate - passed / moves) < 1e-9, f"{prefix}pass_rate", "passed / moves", rate)
+    _check_interval(c, c.get(row, "ci95", prefix), rate, f"{prefix}ci95")
 
 
 def _summary_path(run_dir: str | Path) -> Path:

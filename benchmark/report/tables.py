@@ -281,7 +281,49 @@ def table_two(runs: list[Run]) -> list[Table]:
     if iou:
         iou[-1].notes = [*(f"IoU rule {text}." for text in rule_notes(runs, "iou")),
                          "The paper uses this metric only on the real robot."]
-    return [*main, _interval_table(runs), *paper_rule, *iou, _error_table(runs)]
+    return [*main, _interval_table(runs), *paper_rule, *iou, _error_table(runs), *_template_table(runs)]
+
+
+TEMPLATE_SPLITS = ("seen", "unseen-instructions")
+
+
+def _template_table(runs: list[Run]) -> list[Table]:
+    """Moves passing the headline rule per sentence structure of the instruction, for the runs whose
+    summary counts them: where a policy has learned the words and where only the seen templates."""
+    from tasks.instructions import templates
+
+    counted = [run for run in runs if run.summary.get("templates")]
+    if not counted:
+        return []
+    by_run = {run.run_id: {(r["family"], r["split"], r["template"]): r for r in run.summary["templates"]}
+              for run in counted}
+    rows, hover, breaks = [], [], set()
+    for split in TEMPLATE_SPLITS:
+        if rows:
+            breaks.add(len(rows))
+        for family in FAMILY_IDS:
+            for template in templates(family, split):
+                found = [by_run[run.run_id].get((family, split, template)) for run in counted]
+                if all(r is None for r in found):
+                    continue
+                rows.append([SPLIT_TITLES[split], FAMILY_TITLES[family], template] +
+                            [NO_VALUE if r is None else f"{_pct(r['pass_rate'])} ({r['passed']}/{r['moves']})"
+                             for r in found])
+                hover.append(["", "", ""] + ["" if r is None else
+                                             f"Wilson 95% CI {_pct(r['ci95'][0])}–{_pct(r['ci95'][1])}" for r in found])
+    notes = [
+        "Policy moves that pass the headline rule, in percent (passed / moves), grouped by the sentence "
+        "structure of the instruction the move was given (`tasks.instructions`, slots unfilled). Each move "
+        "is judged from the state the policy acted on, so a move counts here whatever the episode's other "
+        "moves did; a triangle instruction names two moves. Wilson intervals: hover in index.html, or "
+        "`templates` in each run's summary.json.",
+        "The unseen-instructions structures appear nowhere in training; a structure far below its family's "
+        "others shows the policy reading word positions, not words. Unseen tasks reuse the seen structures "
+        "(their counts are in summary.json).",
+    ]
+    header = ["Split", "Family", "Sentence structure"] + [f"{_policy_text(run)} [{run.run_id}]" for run in counted]
+    return [Table("Table II-t: policy moves passing the headline rule, by sentence structure", header, rows,
+                  notes, breaks, wide=True, hover=hover)]
 
 
 def _error_table(runs: list[Run]) -> Table:

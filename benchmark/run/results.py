@@ -40,6 +40,22 @@ def scored(records: list[dict]) -> list[dict]:
             for r in records if r["policy_moves_planned"] > 0]
 
 
+def scored_moves(records: list[dict]) -> list[dict]:
+    """Every policy move the headline rule scored, with the sentence structure of the instruction it was
+    given (tasks.instructions.template_of); an instruction file's own phrasings have none and are left out."""
+    from tasks.instructions import template_of
+
+    moves = []
+    for record in records:
+        given = {a["step"]: a["instruction"] for a in record["actions"] if a["actor"] == "policy"}
+        for score in record["move_scores"]:
+            template = template_of(record["family"], record["split"], given.get(score["step"], ""))
+            if template is not None:
+                moves.append({"family": record["family"], "split": record["split"], "template": template,
+                              "success": score["success"]})
+    return moves
+
+
 def run_summary(prepared: Any, records: list[dict], invocations: list[dict], stderr: TextIO) -> tuple[dict, Path]:
     """Builds and writes the run's summary.json; what it says about the policy comes from its contract
     (policies.base.Policy.info)."""
@@ -51,7 +67,7 @@ def run_summary(prepared: Any, records: list[dict], invocations: list[dict], std
         policy=options.policy, policy_options=dict(options.policy_options), privileged=bool(policy.privileged),
         checkpoint=options.checkpoint, demos=info.demos, mode=options.mode,
         config_hash=prepared.config_hash, versions=prepared.versions, command=options.command,
-        episodes=scored(records), capacity=_capacity(prepared, stderr), throughput=throughput(invocations),
+        episodes=scored(records), moves=scored_moves(records), capacity=_capacity(prepared, stderr), throughput=throughput(invocations),
         text_encoder=info.text_encoder,
         image_size=SceneConfig().image_size if info.image_size is None else info.image_size,
         success_classifier=info.success_classifier, edge_gnn=info.edge_gnn)
