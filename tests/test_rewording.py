@@ -10,7 +10,7 @@ import pytest
 from tasks.instructions import instruction_set, instructions_for
 from tasks.names import FAMILY_IDS
 from training.ours import paraphrases
-from training.rewording import CLOSINGS, JOINERS, OPENINGS, reword
+from training.rewording import CLOSINGS, HOLDING_CLAUSES, JOINERS, OPENINGS, PARTICLES, reword
 
 
 def _words(text: str) -> list[str]:
@@ -33,26 +33,50 @@ def test_rewording_is_seeded_and_changes_sentences() -> None:
     assert sum(r != t for r, t in zip(first, texts)) > len(texts) // 2
 
 
+TRIANGLE = "Fold the top left corner to the bottom right corner, then fold the top right corner to the bottom left corner."
+
+
+def test_rewording_without_particles_is_what_the_shipped_checkpoints_were_trained_on() -> None:
+    # Written down before `particles` existed: the option must not change the other draws.
+    assert [reword(TRIANGLE, _rng(seed)) for seed in (0, 2, 5)] == [
+        "Fold top left corner to bottom right corner, then fold the top right corner to the bottom left corner.",
+        "Fold the top left corner to the bottom right corner. Then fold the top right corner to the bottom left "
+        "corner carefully.",
+        "Could you fold the top left corner to the bottom right corner, then fold the top right corner to the "
+        "bottom left corner?"]
+
+
+def test_particles_put_up_and_down_where_they_are_not_directions() -> None:
+    texts = [i.text for family in ("corner", "triangle") for i in instruction_set(family, "seen")]
+    rng = _rng(6)
+    reworded = [reword(t, rng, particles=True) for t in texts]
+    words = [set(_words(t)) for t in reworded]
+    assert sum("up" in w for w in words) > len(texts) // 20 and sum("down" in w for w in words) > len(texts) // 20
+    assert any(t.startswith("Fold up the ") for t in reworded) and any(", then fold over the " in t for t in reworded)
+
+
 @pytest.mark.parametrize("family", FAMILY_IDS)
-def test_a_reworded_instruction_keeps_every_content_word_in_order(family: str) -> None:
+@pytest.mark.parametrize("particles", [False, True])
+def test_a_reworded_instruction_keeps_every_content_word_in_order(family: str, particles: bool) -> None:
     rng = _rng(0)
     for instruction in instruction_set(family, "seen"):
         content = [w for w in _words(instruction.text) if w != "the"]
-        reworded = iter(_words(reword(instruction.text, rng)))
+        reworded = iter(_words(reword(instruction.text, rng, particles)))
         assert all(word in reworded for word in content), instruction.text   # a subsequence
 
 
 def test_rewording_adds_no_word_or_sentence_of_the_unseen_instructions() -> None:
     seen, unseen = _vocabulary("seen") | _vocabulary("unseen-tasks"), _vocabulary("unseen-instructions")
-    added = {w for phrase in OPENINGS + CLOSINGS + JOINERS for w in _words(phrase)}
+    added = {w for phrase in OPENINGS + CLOSINGS + JOINERS + HOLDING_CLAUSES for w in _words(phrase)}
+    added |= {w for particles in PARTICLES.values() for w in particles}
     assert not added & (unseen - seen), "rewording must not borrow the unseen split's own words"
     unseen_sentences = {" ".join(_words(i.text)) for family in FAMILY_IDS
                         for i in instruction_set(family, "unseen-instructions")}
     rng = _rng(1)
     for family in FAMILY_IDS:
         for instruction in instruction_set(family, "seen"):
-            for _ in range(4):
-                reworded = reword(instruction.text, rng)
+            for particles in (False, True, True, False):
+                reworded = reword(instruction.text, rng, particles)
                 assert " ".join(_words(reworded)) not in unseen_sentences
                 assert set(_words(reworded)) <= seen | added
 
@@ -72,7 +96,8 @@ def test_paraphrases_reword_only_the_requested_share_of_augmented_views() -> Non
 
 @pytest.mark.parametrize("options, message", [
     ({"reworded": 1.5}, "--reworded is a fraction of the paraphrased views, between 0 and 1; got 1.5"),
-    ({"reworded": 0.5, "paraphrase": False}, "--reworded rewords the paraphrased views: leave out --no-paraphrase")])
+    ({"reworded": 0.5, "paraphrase": False}, "--reworded rewords the paraphrased views: leave out --no-paraphrase"),
+    ({"particles": True}, "--particles is a kind of rewording: give --reworded FRACTION too")])
 def test_a_bad_reworded_share_is_refused_before_any_work(options: dict, message: str, tmp_path) -> None:
     from training.ours import train_ours
 

@@ -78,12 +78,14 @@ def _text_table(texts: list[str], encoder) -> tuple[dict[str, int], torch.Tensor
     return {t: i for i, t in enumerate(texts)}, torch.from_numpy(tokens), torch.from_numpy(mask)
 
 
-def paraphrases(samples: list[Sample], variants: int, seed: int, reworded: float = 0.0) -> list[list[str]]:
+def paraphrases(samples: list[Sample], variants: int, seed: int, reworded: float = 0.0,
+                particles: bool = False) -> list[list[str]]:
     """The instruction of every (sample, variant): the demonstration's own for the first variant, for the
     others a seen phrasing of the same sub-task drawn from a seeded generator. Each demonstrated step
     thus teaches several ways of saying it, all from the seen split's templates (the unseen-instruction
     split's templates are never drawn). A fraction `reworded` of those other variants is then passed
-    through training.rewording.reword (its own generator, so the phrasings drawn do not change)."""
+    through training.rewording.reword (its own generator, so the phrasings drawn do not change), with
+    its phrasal verbs when `particles`."""
     from tasks.instructions import instructions_for
     from training.rewording import reword
 
@@ -94,21 +96,21 @@ def paraphrases(samples: list[Sample], variants: int, seed: int, reworded: float
         pool = [i.text for i in instructions_for(sample.family, sample.subtask, "seen")] or [sample.instruction]
         texts = [sample.instruction] + [pool[int(rng.integers(len(pool)))] for _ in range(variants - 1)]
         if reworded > 0:
-            texts = texts[:1] + [reword(t, noise) if noise.random() < reworded else t for t in texts[1:]]
+            texts = texts[:1] + [reword(t, noise, particles) if noise.random() < reworded else t for t in texts[1:]]
         out.append(texts)
     return out
 
 
 def build_tensors(samples: list[Sample], config: OursConfig, variants: int, seed: int, encoder, gnn,
                   after: bool = False, paraphrase: bool = False, rotation: str = "pose-range",
-                  reworded: float = 0.0) -> Tensors:
+                  reworded: float = 0.0, particles: bool = False) -> Tensors:
     """Inputs and targets of every sample under `variants` augmentations (the first: none; `rotation`:
     training.samples.ROTATIONS); with `paraphrase`, each augmented variant also reads another seen phrasing
     of its sub-task (a fraction `reworded` of them reworded); with `after`, the observations after each step
     instead (for the success classifier, one variant)."""
     from policies.shared.edge_gnn import graph_batch
 
-    instructions = (paraphrases(samples, variants, seed, reworded) if paraphrase
+    instructions = (paraphrases(samples, variants, seed, reworded, particles) if paraphrase
                     else [[s.instruction] * variants for s in samples])
     index, text, text_mask = _text_table([t for texts in instructions for t in texts], encoder)
     views = augmentations(samples, variants, seed, rotation)
@@ -270,7 +272,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                threads: int = 2, demos: int | None = None, holdout_every: int = 10, paraphrase: bool = True,
                rotation: str = "pose-range", hand_order: str = "oracle", place_given_pick: bool = False,
                precision: str = "auto", init: str | None = None, train_blocks: int | None = None,
-               relabel: bool = False, reworded: float = 0.0, quiet: bool = False, command: str = "") -> dict[str, Any]:
+               relabel: bool = False, reworded: float = 0.0, particles: bool = False, quiet: bool = False,
+               command: str = "") -> dict[str, Any]:
     """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png).
 
     `init`: start from this checkpoint's weights (the same configuration, but for the kind of place head,
@@ -278,7 +281,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     `init`): train only the last N encoder blocks (0: none) and the heads; the frozen part's output is
     computed once per training row, so an epoch costs the trained part only. `relabel`: train on
     training.samples.relabelled_samples too (other seen sub-tasks' oracle actions from the same states).
-    `reworded`: the fraction of paraphrased views whose instruction is reworded (training.rewording)."""
+    `reworded`: the fraction of paraphrased views whose instruction is reworded (training.rewording);
+    `particles`: that rewording also gives verbs particles ("fold up") and ends on "and press it down"."""
     from policies.shared.edge_gnn import load_edge_gnn
     from policies.shared.text import load_text_encoder
 
@@ -295,6 +299,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
         raise ValueError(f"--reworded is a fraction of the paraphrased views, between 0 and 1; got {reworded}")
     if reworded and not paraphrase:
         raise ValueError("--reworded rewords the paraphrased views: leave out --no-paraphrase")
+    if particles and not reworded:
+        raise ValueError("--particles is a kind of rewording: give --reworded FRACTION too")
     torch.set_num_threads(threads)
     torch.manual_seed(seed)   # parameter initialisation; the loop seeds its own generators
     started = time.perf_counter()
@@ -318,7 +324,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
             raise ValueError(f"the edge GNN {gnn_path} was trained for K = {gnn.config['nodes']} nodes, the {config_name} "
                              f"configuration has K = {config.nodes}")
     train_tensors = build_tensors(train_samples, config, variants, seed, encoder, gnn, paraphrase=paraphrase,
-                                  rotation=rotation, reworded=reworded)
+                                  rotation=rotation, reworded=reworded, particles=particles)
     validation_tensors = build_tensors(validation_samples, config, 1, seed, encoder, gnn)
     prepared_s = time.perf_counter() - started
     model = OursModel(config, gnn) if start is None else start
@@ -338,7 +344,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 **({} if hand_order == "either" else {"hand_order": hand_order}),
                 "demos_per_family": per_family, "gnn": None if gnn_path is None else Path(gnn_path).name,
                 **({} if init is None else {"init": file_sha256(init), "train_blocks": train_blocks}),
-                **({"relabel": True} if relabel else {}), **({"reworded": reworded} if reworded else {})}
+                **({"relabel": True} if relabel else {}), **({"reworded": reworded} if reworded else {}),
+                **({"particles": True} if particles else {})}
 
     if config.place_given_pick:
         jitter = torch.randn(len(train_tensors), 2, 2, generator=torch.Generator().manual_seed(seed + 13)) * PICK_JITTER_PX
@@ -377,7 +384,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 "text_encoder_name": encoder.name, "validation": metrics, "training_samples": len(train_samples),
                 "relabelled_samples": len(train_samples) - len(observed),
                 "validation_samples": len(validation_samples), "variants": variants, "paraphrase": paraphrase, "rotation": rotation,
-                "hand_order": hand_order, **({"reworded": reworded} if reworded else {}), "loop": asdict(loop),
+                "hand_order": hand_order, **({"reworded": reworded} if reworded else {}),
+                **({"particles": True} if particles else {}), "loop": asdict(loop),
                 "seconds": round(training_s, 1), "preparation_seconds": round(prepared_s, 1), "threads": threads,
                 "cpu": cpu_kind(), "command": command,
                 "gnn": identity["gnn"], **({} if gnn is None else {"gnn_validation": gnn_validation}),
