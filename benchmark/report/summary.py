@@ -69,6 +69,7 @@ Rates are fractions in [0, 1]; tables print them as percentages.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -179,7 +180,7 @@ def template_rows(moves: Iterable[Mapping[str, Any]]) -> list[dict]:
         if not _is_bool(move["success"]):
             raise ValueError(f"move {index}: 'success' must be a bool, got {move['success']!r}")
         cells.setdefault((family, split, template), []).append(bool(move["success"]))
-    order = {(f, s): i for i, (f, s) in enumerate((f, s) for f in FAMILY_IDS for s in SPLITS)}
+    order = {cell: i for i, cell in enumerate(itertools.product(FAMILY_IDS, SPLITS))}
     rows = []
     for (family, split, template), passes in sorted(cells.items(), key=lambda kv: order[kv[0][:2]]):
         passed, n = sum(passes), len(passes)
