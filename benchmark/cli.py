@@ -187,6 +187,9 @@ def _parser() -> argparse.ArgumentParser:
     trainer.add_argument("--particles", action="store_true",
                          help="with --reworded: also phrasal verbs (\"fold up the corner\", \"... and press it "
                               "down\"), so that up and down are not only directions")
+    trainer.add_argument("--landmark-offsets", type=float, default=0.0, metavar="WEIGHT",
+                         help="also teach every pick candidate near a graspable landmark (a keypoint some seen "
+                              "sub-task picks) the offset that reaches it exactly, whatever the words (default 0: off)")
     trainer.add_argument("--quiet", action="store_true", help="no progress bar")
 
     predict = commands.add_parser("predict", help="one action of a policy for a depth image from a top-down camera, "
@@ -453,7 +456,8 @@ def _train(args: argparse.Namespace, command: str) -> int:
                                 rotation=args.rotation, hand_order=args.hand_order,
                                 place_given_pick=args.place_given_pick, precision=args.precision,
                                 init=args.init, train_blocks=args.train_blocks, relabel=args.relabel,
-                                reworded=args.reworded, particles=args.particles, quiet=args.quiet,
+                                reworded=args.reworded, particles=args.particles,
+                                landmark_offsets=args.landmark_offsets, quiet=args.quiet,
                                 command=command)
     except (DemoFileError, FileNotFoundError, ValueError) as error:
         raise UsageError(str(error)) from None

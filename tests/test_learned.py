@@ -160,6 +160,38 @@ def test_relabelled_samples_are_the_other_seen_subtasks_a_state_admits(demos: Pa
     assert any(s.relabelled for s in train) and not any(s.relabelled for s in validation)
 
 
+def test_graspable_landmarks_are_the_seen_picks_and_each_pick_is_one_of_the_visible(demos: Path) -> None:
+    from training.samples import graspable_landmarks, relabelled_samples, samples_of
+
+    # The towel's four corners (the bottom-right one from the triangle fold's picks); never a keypoint
+    # that only an unseen sub-task picks.
+    assert graspable_landmarks("square") == ("bottom_left", "bottom_right", "top_left", "top_right")
+    assert graspable_landmarks("tshirt") == ("right_sleeve_tip",)
+    assert graspable_landmarks("trousers") == ("left_hem_outer", "waist_left")
+    for family in ("corner", "half"):
+        for demo in read_demonstrations(demo_path(demos, family)):
+            for sample in samples_of(demo) + relabelled_samples(demo):
+                for hand in range(2 if sample.two_handed else 1):
+                    assert np.linalg.norm(sample.landmark_px - sample.pick_px[hand], axis=1).min() < 0.5
+    # A turned view turns the landmarks with the image.
+    sample = samples_of(next(iter(read_demonstrations(demo_path(demos, "corner")))))[0]
+    turn = PlaneTransform(np.radians(20.0), (3.0, -2.0), 111.5)
+    assert np.allclose(view(sample, turn).landmark_px, turn.apply(sample.landmark_px))
+
+
+def test_the_landmark_loss_teaches_offsets_that_reach_the_nearest_landmark() -> None:
+    from policies.shared.blocks import landmark_offset_loss
+
+    anchors = torch.tensor([[[0.0, 0.0], [10.0, 0.0], [200.0, 200.0]]])
+    valid = torch.ones(1, 3, dtype=torch.bool)
+    landmarks, present = torch.tensor([[[2.0, 1.0], [9.0, 1.0]]]), torch.tensor([[True, True]])
+    reaching = torch.tensor([[[[2.0, 1.0], [-1.0, 1.0], [50.0, 50.0]]]]).expand(1, 2, 3, 2)
+    assert float(landmark_offset_loss(reaching, anchors, valid, landmarks, present, 6.0, 16.0)) < 1e-6
+    # Far candidates do not count; near ones pointing elsewhere do; without landmarks there is nothing to learn.
+    assert float(landmark_offset_loss(torch.zeros(1, 2, 3, 2), anchors, valid, landmarks, present, 6.0, 16.0)) > 0.01
+    assert float(landmark_offset_loss(torch.zeros(1, 2, 3, 2), anchors, valid, landmarks, ~present, 6.0, 16.0)) == 0.0
+
+
 def test_paraphrases_are_seen_phrasings_of_the_same_subtask_and_seeded(demos: Path) -> None:
     from tasks.instructions import instructions_for
     from training.ours import paraphrases

@@ -29,7 +29,7 @@ from torch.nn import functional as F
 from policies.learned.ours.configuration import OursConfig, preset
 from policies.learned.ours.modeling import (OursModel, file_sha256, graph_arrays, image_channels, round_to_half,
                                             save_checkpoint)
-from policies.shared.blocks import point_loss
+from policies.shared.blocks import landmark_offset_loss, point_loss
 from policies.shared.hardware import cpu_kind
 from policies.shared.observation import image_input, lift_pixel
 from training.demos import dataset_files, dataset_hash, read_demonstrations
@@ -40,6 +40,7 @@ GRASP_THRESHOLD_M = 0.02    # tasks.primitive.PrimitiveConfig: the gripper takes
 # A place conditioned on its pick learns from the oracle's pick, moved by this much (network pixels, per
 # row and hand, fixed for the run): a policy's own picks are ~1 px off (validation's median ~2.5 mm).
 PICK_JITTER_PX = 1.0
+MAX_LANDMARKS = 8          # graspable landmarks per view (training.samples.graspable_landmarks: at most 6 now)
 
 
 class Tensors:
@@ -115,7 +116,7 @@ def build_tensors(samples: list[Sample], config: OursConfig, variants: int, seed
     index, text, text_mask = _text_table([t for texts in instructions for t in texts], encoder)
     views = augmentations(samples, variants, seed, rotation)
     rows: dict[str, list] = {k: [] for k in ("image", "text_index", "pick_px", "place_px", "hands", "completes",
-                                             "success", "node_uv", "node_valid", "graphs")}
+                                             "success", "node_uv", "node_valid", "graphs", "landmark_px")}
     scale = config.image_size / samples[0].camera.width
     for sample, texts, transforms in zip(samples, instructions, views):
         for transform, instruction in zip(transforms, texts):
@@ -125,6 +126,10 @@ def build_tensors(samples: list[Sample], config: OursConfig, variants: int, seed
             rows["text_index"].append(index[instruction])
             rows["pick_px"].append(np.nan_to_num(seen.pick_px * scale, nan=0.0))
             rows["place_px"].append(np.nan_to_num(seen.place_px * scale, nan=0.0))
+            landmarks = np.full((MAX_LANDMARKS, 2), np.nan)
+            if seen.landmark_px is not None:
+                landmarks[:len(seen.landmark_px)] = seen.landmark_px[:MAX_LANDMARKS] * scale
+            rows["landmark_px"].append(landmarks)
             rows["hands"].append(2 if sample.two_handed else 1)
             rows["completes"].append(sample.completes and not after)
             rows["success"].append(after and sample.completes)
@@ -138,6 +143,8 @@ def build_tensors(samples: list[Sample], config: OursConfig, variants: int, seed
            "place_px": torch.tensor(np.asarray(rows["place_px"]), dtype=torch.float32),
            "hands": torch.tensor(rows["hands"]), "completes": torch.tensor(rows["completes"], dtype=torch.float32),
            "success": torch.tensor(rows["success"], dtype=torch.float32)}
+    landmarks = torch.tensor(np.asarray(rows["landmark_px"]), dtype=torch.float32)
+    out.update(landmark_px=torch.nan_to_num(landmarks, nan=0.0), landmark_valid=~torch.isnan(landmarks[..., 0]))
     if config.use_graph:
         features = []
         with torch.inference_mode():
@@ -152,12 +159,15 @@ HAND_ORDERS = ("oracle", "either")
 
 
 def action_loss(out: dict[str, torch.Tensor], pick_px: torch.Tensor, place_px: torch.Tensor, hands: torch.Tensor,
-                config: OursConfig, hand_order: str = "oracle") -> tuple[torch.Tensor, dict[str, float]]:
+                config: OursConfig, hand_order: str = "oracle", landmarks: tuple[torch.Tensor, torch.Tensor] | None = None,
+                landmark_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
     """Pick and place losses plus the two-handed BCE; batch means. A two-handed step's hands are scored
     in the oracle's order (`hand_order="oracle"`: its sub-task's moves, named in the cloth's own frame,
     so the order turns with the cloth) or under the better of the two assignments ("either", the earlier
     checkpoints'). "either" lets each view settle on its own assignment: once views turn the cloth by up
-    to 160 degrees, the two heads learned a mixture and picked one corner of each edge."""
+    to 160 degrees, the two heads learned a mixture and picked one corner of each edge. With
+    `landmark_weight`, the pick offsets also learn to reach the nearest of `landmarks` (pixels, valid)
+    from every candidate near one (policies.shared.blocks.landmark_offset_loss)."""
     def per_hand(pick: torch.Tensor, place: torch.Tensor) -> torch.Tensor:
         return (point_loss(out["pick_logits"].float(), out["pick_offsets"].float(), out["pick_anchors"],
                            out["pick_valid"], pick, config.pick_sigma_px, 16.0)
@@ -173,7 +183,13 @@ def action_loss(out: dict[str, torch.Tensor], pick_px: torch.Tensor, place_px: t
         action = torch.where(two, straight.sum(1), straight[:, 0])
     two_handed = F.binary_cross_entropy_with_logits(out["two_handed"].float(), two.float())
     loss = action.mean() + two_handed
-    return loss, {"action": action.mean().item(), "two_handed": two_handed.item()}
+    parts = {"action": action.mean().item(), "two_handed": two_handed.item()}
+    if landmark_weight:
+        snap = landmark_offset_loss(out["pick_offsets"].float(), out["pick_anchors"], out["pick_valid"], *landmarks,
+                                    config.pick_sigma_px, 16.0).mean()
+        loss = loss + landmark_weight * 10.0 * snap
+        parts["landmarks"] = snap.item()
+    return loss, parts
 
 
 def _metres_per_pixel(sample: Sample, image_size: int) -> float:
@@ -272,8 +288,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                threads: int = 2, demos: int | None = None, holdout_every: int = 10, paraphrase: bool = True,
                rotation: str = "pose-range", hand_order: str = "oracle", place_given_pick: bool = False,
                precision: str = "auto", init: str | None = None, train_blocks: int | None = None,
-               relabel: bool = False, reworded: float = 0.0, particles: bool = False, quiet: bool = False,
-               command: str = "") -> dict[str, Any]:
+               relabel: bool = False, reworded: float = 0.0, particles: bool = False,
+               landmark_offsets: float = 0.0, quiet: bool = False, command: str = "") -> dict[str, Any]:
     """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png).
 
     `init`: start from this checkpoint's weights (the same configuration, but for the kind of place head,
@@ -282,7 +298,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     computed once per training row, so an epoch costs the trained part only. `relabel`: train on
     training.samples.relabelled_samples too (other seen sub-tasks' oracle actions from the same states).
     `reworded`: the fraction of paraphrased views whose instruction is reworded (training.rewording);
-    `particles`: that rewording also gives verbs particles ("fold up") and ends on "and press it down"."""
+    `particles`: that rewording also gives verbs particles ("fold up") and ends on "and press it down".
+    `landmark_offsets`: the weight of the pick offsets' landmark loss (0: off; see action_loss)."""
     from policies.shared.edge_gnn import load_edge_gnn
     from policies.shared.text import load_text_encoder
 
@@ -299,6 +316,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
         raise ValueError(f"--reworded is a fraction of the paraphrased views, between 0 and 1; got {reworded}")
     if reworded and not paraphrase:
         raise ValueError("--reworded rewords the paraphrased views: leave out --no-paraphrase")
+    if landmark_offsets < 0:
+        raise ValueError(f"--landmark-offsets is a loss weight, 0 or more; got {landmark_offsets}")
     if particles and not reworded:
         raise ValueError("--particles is a kind of rewording: give --reworded FRACTION too")
     torch.set_num_threads(threads)
@@ -345,7 +364,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 "demos_per_family": per_family, "gnn": None if gnn_path is None else Path(gnn_path).name,
                 **({} if init is None else {"init": file_sha256(init), "train_blocks": train_blocks}),
                 **({"relabel": True} if relabel else {}), **({"reworded": reworded} if reworded else {}),
-                **({"particles": True} if particles else {})}
+                **({"particles": True} if particles else {}),
+                **({"landmark_offsets": landmark_offsets} if landmark_offsets else {})}
 
     if config.place_given_pick:
         jitter = torch.randn(len(train_tensors), 2, 2, generator=torch.Generator().manual_seed(seed + 13)) * PICK_JITTER_PX
@@ -358,7 +378,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
             out = model.decode(rows["prefix"][batch], rows["padding"][batch], **graph, **given, first_block=frozen_blocks)
         else:
             out = model(**train_tensors.inputs(batch), **given)
-        return action_loss(out, rows["pick_px"][batch], rows["place_px"][batch], rows["hands"][batch], config, hand_order)
+        return action_loss(out, rows["pick_px"][batch], rows["place_px"][batch], rows["hands"][batch], config, hand_order,
+                           (rows["landmark_px"][batch], rows["landmark_valid"][batch]), landmark_offsets)
 
     loop = LoopConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, bf16=uses_bf16(precision))
     log = train(model, len(train_tensors), loss_fn,
@@ -385,7 +406,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 "relabelled_samples": len(train_samples) - len(observed),
                 "validation_samples": len(validation_samples), "variants": variants, "paraphrase": paraphrase, "rotation": rotation,
                 "hand_order": hand_order, **({"reworded": reworded} if reworded else {}),
-                **({"particles": True} if particles else {}), "loop": asdict(loop),
+                **({"particles": True} if particles else {}),
+                **({"landmark_offsets": landmark_offsets} if landmark_offsets else {}), "loop": asdict(loop),
                 "seconds": round(training_s, 1), "preparation_seconds": round(prepared_s, 1), "threads": threads,
                 "cpu": cpu_kind(), "command": command,
                 "gnn": identity["gnn"], **({} if gnn is None else {"gnn_validation": gnn_validation}),

@@ -2,7 +2,8 @@
 
 A sample is one policy step of a demonstration: the observation before it (depth, mask, camera), the
 instruction, each hand's pick and place in pixels, whether both hands acted, whether the step completed
-its sub-task, and the observation after it (for the success classifier).
+its sub-task, the observation after it (for the success classifier), and the pixels of the graspable
+landmarks visible on the cloth (`graspable_landmarks`: what the pick offsets learn to snap to).
 
 Augmentation is a rotation and shift of the image plane about its centre, applied to everything at once:
 the depth image and mask are resampled (nearest pixel, so no depth is invented across an edge), the
@@ -51,6 +52,42 @@ class Sample:
     particles: np.ndarray      # (N, 3) the true cloth before the step (to check which vertex a pick takes)
     grasped_vertex: np.ndarray  # (2,) the oracle's vertices
     relabelled: bool = False    # another seen sub-task's oracle action from this state (relabelled_samples)
+    landmark_px: np.ndarray | None = None   # (M, 2) the visible graspable landmarks (graspable_landmarks)
+
+
+# A keypoint is covered when every pixel around it sees cloth more than this above it: the flat cloth is
+# rendered 3-4 mm above its vertices, a layer folded over it another 6 mm or more.
+LANDMARK_COVER_M = 0.006
+
+
+def graspable_landmarks(cloth_kind: str) -> tuple[str, ...]:
+    """The keypoints some seen sub-task picks, over every family folding this kind of cloth (the corner
+    fold's towel learns the bottom-right corner from the triangle fold's picks). Only seen sub-tasks count,
+    so no keypoint that only an unseen task picks (the T-shirt's left sleeve tip) is taught as graspable."""
+    from tasks.families import FAMILY_IDS, get_family
+
+    names = []
+    for family in map(get_family, FAMILY_IDS):
+        if family.cloth_kind == cloth_kind:
+            names += [move.pick for subtask in family.subtasks.values() if subtask.role == "seen" for move in subtask.moves]
+    return tuple(sorted(set(names)))
+
+
+def visible_landmarks_px(demo: Demonstration, step: int) -> np.ndarray:
+    """(M, 2) pixels of the graspable landmarks on the cloth's top surface before `step`: where a gripper
+    coming from above can take them (a pick near one is meant to take it exactly, whatever the words)."""
+    from tasks.families import get_family
+
+    camera, depth = demo.camera, demo.depth_m[step]
+    names = graspable_landmarks(get_family(demo.family).cloth_kind)
+    points = demo.particles[step][[demo.keypoints[n] for n in names]].astype(np.float64)
+    uv = camera.world_to_pixel(points)
+    around = np.arange(-1, 2)
+    cols = np.clip(np.rint(uv[:, 0]).astype(int)[:, None, None] + around[None, None, :], 0, camera.width - 1)
+    rows = np.clip(np.rint(uv[:, 1]).astype(int)[:, None, None] + around[None, :, None], 0, camera.height_px - 1)
+    lowest_surface_depth = depth[rows, cols].reshape(len(points), -1).max(axis=1)   # a corner's pixel may be the table's
+    visible = lowest_surface_depth >= camera.position[2] - points[:, 2] - LANDMARK_COVER_M
+    return uv[visible]
 
 
 def is_validation(instance: int, every: int = VALIDATION_EVERY) -> bool:
@@ -60,7 +97,7 @@ def is_validation(instance: int, every: int = VALIDATION_EVERY) -> bool:
 def samples_of(demo: Demonstration) -> list[Sample]:
     return [Sample(demo.family, demo.instance, t, demo.camera, demo.depth_m[t], demo.mask[t], demo.depth_m[t + 1],
                    demo.mask[t + 1], demo.instruction[t], demo.rotation_deg, demo.subtask[t], demo.pick_px[t], demo.place_px[t], bool(demo.two_handed[t]),
-                   bool(demo.done[t]), demo.particles[t], demo.grasped_vertex[t])
+                   bool(demo.done[t]), demo.particles[t], demo.grasped_vertex[t], landmark_px=visible_landmarks_px(demo, t))
             for t in demo.policy_steps()]
 
 
@@ -105,7 +142,8 @@ def relabelled_samples(demo: Demonstration) -> list[Sample]:
             out.append(Sample(demo.family, demo.instance, t, demo.camera, demo.depth_m[t], demo.mask[t], None, None,
                               phrasings[int(rng.integers(len(phrasings)))].text, demo.rotation_deg, other.id,
                               demo.camera.world_to_pixel(pick), demo.camera.world_to_pixel(place),
-                              len(other.steps[k]) == 2, k == len(other.steps) - 1, demo.particles[t], vertex, relabelled=True))
+                              len(other.steps[k]) == 2, k == len(other.steps) - 1, demo.particles[t], vertex, relabelled=True,
+                              landmark_px=visible_landmarks_px(demo, t)))
     return out
 
 
@@ -172,6 +210,7 @@ class View:
     camera: CameraInfo
     pick_px: np.ndarray
     place_px: np.ndarray
+    landmark_px: np.ndarray | None = None
 
     @property
     def points(self) -> np.ndarray:
@@ -181,10 +220,11 @@ class View:
 def view(sample: Sample, transform: PlaneTransform | None = None, after: bool = False) -> View:
     depth, mask = (sample.after_depth, sample.after_mask) if after else (sample.depth, sample.mask)
     if transform is None or (transform.angle_rad == 0.0 and transform.shift_px == (0.0, 0.0)):
-        return View(depth, mask, sample.camera, sample.pick_px, sample.place_px)
+        return View(depth, mask, sample.camera, sample.pick_px, sample.place_px, sample.landmark_px)
     table = float(sample.camera.position[2])
+    landmarks = None if sample.landmark_px is None else transform.apply(sample.landmark_px).reshape(-1, 2)
     return View(transform.warp(depth, table), transform.warp(mask, False), sample.camera,
-                transform.apply(sample.pick_px), transform.apply(sample.place_px))
+                transform.apply(sample.pick_px), transform.apply(sample.place_px), landmarks)
 
 
 ROTATIONS = ("pose-range", "small")

@@ -8,7 +8,8 @@
 - :class:`RelativePointHead`: the same, with each hand's candidates also told where they lie relative to
   a given point of that hand (the place relative to its pick, as Transporter networks and CLIPort
   condition the place on the pick);
-- :func:`fourier_features`: continuous pixel positions as features (for tokens that are not on a grid).
+- :func:`fourier_features`: continuous pixel positions as features (for tokens that are not on a grid);
+- :func:`point_loss` and :func:`landmark_offset_loss`: what the heads learn from.
 """
 from __future__ import annotations
 
@@ -140,3 +141,24 @@ def point_loss(logits: torch.Tensor, offsets: torch.Tensor, anchors_px: torch.Te
     wanted = (targets_px[:, :, None, :] - anchors_px[:, None, :, :]) / offset_scale_px
     error = F.smooth_l1_loss(offsets / offset_scale_px, wanted, reduction="none", beta=0.05).sum(-1)
     return cross_entropy + 10.0 * (soft_target * error).sum(-1)
+
+
+def landmark_offset_loss(offsets: torch.Tensor, anchors_px: torch.Tensor, valid: torch.Tensor,
+                         landmarks_px: torch.Tensor, landmark_valid: torch.Tensor, sigma_px: float,
+                         offset_scale_px: float) -> torch.Tensor:
+    """Per sample (B,): every candidate's offsets, in every hand, against the way to its nearest landmark
+    (landmarks_px (B, M, 2), landmark_valid (B, M)), weighted by a Gaussian of that distance (sigma_px) and
+    averaged over the weights. `point_loss` teaches offsets only around the demonstrated targets, so a
+    candidate the words choose for a part never picked in its context (the corner fold's bottom-right
+    corner) had an untrained offset and took a neighbouring vertex; this teaches every candidate near any
+    graspable landmark to reach it exactly, whatever the instruction."""
+    distance2 = ((anchors_px[:, :, None, :] - landmarks_px[:, None, :, :]) ** 2).sum(-1)        # (B, C, M)
+    distance2 = distance2.masked_fill(~landmark_valid[:, None, :], float("inf"))
+    nearest2, index = distance2.min(dim=-1)                                                     # (B, C)
+    target = torch.gather(landmarks_px, 1, index[..., None].expand(-1, -1, 2))                  # (B, C, 2)
+    weight = torch.where(valid & torch.isfinite(nearest2), torch.exp(-nearest2.clamp_max(1e6) / (2 * sigma_px ** 2)),
+                         torch.zeros_like(nearest2))
+    wanted = ((target - anchors_px) / offset_scale_px)[:, None]                                 # (B, 1, C, 2)
+    error = F.smooth_l1_loss(offsets / offset_scale_px, wanted.expand_as(offsets), reduction="none", beta=0.05).sum(-1)
+    hands = offsets.shape[1]
+    return (weight[:, None] * error).sum((1, 2)) / (hands * weight.sum(-1)).clamp_min(1e-6)
