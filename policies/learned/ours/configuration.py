@@ -44,8 +44,10 @@ class OursConfig:
     pick_sigma_px: float = 6.0    # the soft target's width over candidates
     place_sigma_px: float = 8.0
     # The place head sees each candidate's displacement from its hand's pick (blocks.RelativePointHead;
-    # `bench train --place-given-pick`). Off in the presets and the shipped checkpoints, which it has not
-    # yet beaten (docs/learned_policies.md); a checkpoint without the key reads as off.
+    # `bench train --place-given-pick`). On in the shipped checkpoints (fine-tuned so: a corner never
+    # folded to the centre in its family was put down 14 mm past its place without it); off in the
+    # presets, since trained from nothing it has not paid (docs/learned_policies.md). A checkpoint without
+    # the key reads as off.
     place_given_pick: bool = False
 
     @classmethod
