@@ -168,7 +168,7 @@ def _parser() -> argparse.ArgumentParser:
                               "better of the two assignments (the earlier checkpoints')")
     trainer.add_argument("--place-given-pick", action="store_true",
                          help="the place head also sees every patch's displacement from its hand's pick "
-                              "(off in the shipped checkpoints; docs/learned_policies.md)")
+                              "(on in the shipped checkpoints, fine-tuned with it; docs/learned_policies.md)")
     trainer.add_argument("--precision", default="auto", choices=("auto", "bf16", "float32"),
                          help="auto (default): bf16 autocast where the CPU computes bf16 natively (AVX512-BF16, "
                               "AMX), float32 elsewhere, where emulated bf16 is about 10x slower")
