@@ -64,7 +64,8 @@ def graspable_landmarks(cloth_kind: str) -> tuple[str, ...]:
     """The keypoints some seen sub-task picks, over every family folding this kind of cloth (the corner
     fold's towel learns the bottom-right corner from the triangle fold's picks). Only seen sub-tasks count,
     so no keypoint that only an unseen task picks (the T-shirt's left sleeve tip) is taught as graspable."""
-    from tasks.families import FAMILY_IDS, get_family
+    from tasks.families import get_family
+    from tasks.names import FAMILY_IDS
 
     names = []
     for family in map(get_family, FAMILY_IDS):
