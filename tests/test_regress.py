@@ -121,8 +121,8 @@ def test_the_check_fails_for_another_offset_and_for_a_perturbed_weight(tmp_path:
     assert compare("offset", rows["30"], rows["20"])
     original = packaged_checkpoint("ours-nograph")
     payload = torch.load(original, weights_only=True)
-    weight = payload["state_dict"]["place_head.offsets.2.bias"]
-    weight[0] += 0.5                                     # half a patch: the place moves by 8 pixels
+    weight = payload["state_dict"]["place_head.out.3.bias"]   # the place told its pick: (logit, offset u, offset v)
+    weight[1] += 0.5                                     # half a patch: the place moves by 8 pixels
     perturbed = tmp_path / "perturbed.pt"
     torch.save(payload, perturbed)
     before = run_suite(SuitePolicy("ours-nograph", checkpoint=original), runs, 1, suite=TINY)
