@@ -21,6 +21,7 @@ Two rotation schemes (`ROTATIONS`):
 """
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
@@ -60,6 +61,7 @@ class Sample:
 LANDMARK_COVER_M = 0.006
 
 
+@functools.cache   # read for every training sample; the families do not change
 def graspable_landmarks(cloth_kind: str) -> tuple[str, ...]:
     """The keypoints some seen sub-task picks, over every family folding this kind of cloth (the corner
     fold's towel learns the bottom-right corner from the triangle fold's picks). Only seen sub-tasks count,
