@@ -181,6 +181,10 @@ def _parser() -> argparse.ArgumentParser:
     trainer.add_argument("--relabel", action="store_true",
                          help="also train on each demonstrated state labelled with the other seen sub-tasks it admits "
                               "(the oracle's action for them, from the recorded particles; training.samples)")
+    trainer.add_argument("--cross-family", action="store_true",
+                         help="also label each state with the first folds of the other families folding the same "
+                              "cloth, where their corners have not moved (a corner-fold state with a seen "
+                              "triangle's first fold; training.samples.cross_family_samples)")
     trainer.add_argument("--reworded", type=float, default=0.0, metavar="FRACTION",
                          help="reword this fraction of the paraphrased views' instructions (an opening, a closing, "
                               "dropped articles, another joiner; training.rewording; default 0)")
@@ -456,6 +460,7 @@ def _train(args: argparse.Namespace, command: str) -> int:
                                 rotation=args.rotation, hand_order=args.hand_order,
                                 place_given_pick=args.place_given_pick, precision=args.precision,
                                 init=args.init, train_blocks=args.train_blocks, relabel=args.relabel,
+                                cross_family=args.cross_family,
                                 reworded=args.reworded, particles=args.particles,
                                 landmark_offsets=args.landmark_offsets, quiet=args.quiet,
                                 command=command)

@@ -160,6 +160,44 @@ def test_relabelled_samples_are_the_other_seen_subtasks_a_state_admits(demos: Pa
     assert any(s.relabelled for s in train) and not any(s.relabelled for s in validation)
 
 
+def test_cross_family_samples_are_the_other_towel_family_s_first_folds_of_unmoved_corners(demos: Path) -> None:
+    from tasks.families import get_family
+    from tasks.instructions import instructions_for
+    from tasks.names import OPPOSITE_CORNER
+    from training.ours import paraphrases
+    from training.samples import UNMOVED_M, cross_family_samples, samples_of
+
+    triangle = get_family("triangle")
+    found = 0
+    for demo in read_demonstrations(demo_path(demos, "corner")):
+        own = {s.step: s for s in samples_of(demo)}
+        extra = cross_family_samples(demo)
+        assert [s.instruction for s in extra] == [s.instruction for s in cross_family_samples(demo)]
+        for sample in extra:
+            found += 1
+            subtask = triangle.subtasks[sample.subtask]
+            corner = subtask.steps[0][0].pick
+            assert sample.subtask_family == sample.instruction_family == "triangle" and subtask.role == "seen"
+            assert sample.relabelled and not sample.completes and not sample.two_handed and sample.after_depth is None
+            assert sample.instruction in {i.text for i in instructions_for("triangle", sample.subtask, "seen")}
+            assert np.array_equal(sample.depth, own[sample.step].depth)
+            # The corner and the one it is laid on lie where they lay before the first fold ...
+            for name in (corner, OPPOSITE_CORNER[corner]):
+                index = demo.keypoints[name]
+                assert np.linalg.norm(demo.particles[sample.step][index] - demo.particles[0][index]) <= UNMOVED_M
+            # ... so the bottom-right corner is never laid on the centre (the corner fold's unseen task).
+            centre_px = demo.camera.world_to_pixel(demo.particles[sample.step][demo.keypoints["centre"]][None])[0]
+            assert np.linalg.norm(sample.place_px[0] - centre_px) > 40
+        # A variant reads another seen phrasing of the triangle's sub-task.
+        for sample, texts in zip(extra, paraphrases(extra, 4, seed=0)):
+            assert {*texts} <= {i.text for i in instructions_for("triangle", sample.subtask, "seen")}
+    assert found
+    # No other family folds the half fold's rectangle.
+    assert not any(cross_family_samples(d) for d in read_demonstrations(demo_path(demos, "half")))
+    train, validation = split_samples(read_demonstrations(demo_path(demos, "corner")), every=3, cross_family=True)
+    assert any(s.subtask_family for s in train) and not any(s.subtask_family for s in validation)
+
+
 def test_graspable_landmarks_are_the_seen_picks_and_each_pick_is_one_of_the_visible(demos: Path) -> None:
     from training.samples import graspable_landmarks, relabelled_samples, samples_of
 

@@ -94,7 +94,7 @@ def paraphrases(samples: list[Sample], variants: int, seed: int, reworded: float
     noise = np.random.Generator(np.random.PCG64([seed, 11]))
     out = []
     for sample in samples:
-        pool = [i.text for i in instructions_for(sample.family, sample.subtask, "seen")] or [sample.instruction]
+        pool = [i.text for i in instructions_for(sample.instruction_family, sample.subtask, "seen")] or [sample.instruction]
         texts = [sample.instruction] + [pool[int(rng.integers(len(pool)))] for _ in range(variants - 1)]
         if reworded > 0:
             texts = texts[:1] + [reword(t, noise, particles) if noise.random() < reworded else t for t in texts[1:]]
@@ -288,7 +288,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                threads: int = 2, demos: int | None = None, holdout_every: int = 10, paraphrase: bool = True,
                rotation: str = "pose-range", hand_order: str = "oracle", place_given_pick: bool = False,
                precision: str = "auto", init: str | None = None, train_blocks: int | None = None,
-               relabel: bool = False, reworded: float = 0.0, particles: bool = False,
+               relabel: bool = False, cross_family: bool = False, reworded: float = 0.0, particles: bool = False,
                landmark_offsets: float = 0.0, quiet: bool = False, command: str = "") -> dict[str, Any]:
     """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png).
 
@@ -296,7 +296,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     which then starts afresh; its frozen edge GNN too) instead of a fresh network. `train_blocks` (with
     `init`): train only the last N encoder blocks (0: none) and the heads; the frozen part's output is
     computed once per training row, so an epoch costs the trained part only. `relabel`: train on
-    training.samples.relabelled_samples too (other seen sub-tasks' oracle actions from the same states).
+    training.samples.relabelled_samples too (other seen sub-tasks' oracle actions from the same states);
+    `cross_family`: training.samples.cross_family_samples too (the other towel family's first folds).
     `reworded`: the fraction of paraphrased views whose instruction is reworded (training.rewording);
     `particles`: that rewording also gives verbs particles ("fold up") and ends on "and press it down".
     `landmark_offsets`: the weight of the pick offsets' landmark loss (0: off; see action_loss)."""
@@ -329,7 +330,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     files = dataset_files(data)
     demonstrations = [d for path in files for d in read_demonstrations(path, demos)]
     per_family = {f: sum(d.family == f for d in demonstrations) for f in dict.fromkeys(d.family for d in demonstrations)}
-    train_samples, validation_samples = split_samples(demonstrations, holdout_every, relabel)
+    train_samples, validation_samples = split_samples(demonstrations, holdout_every, relabel, cross_family)
     del demonstrations
     gnn = start = None
     if init is not None:
@@ -363,7 +364,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 **({} if hand_order == "either" else {"hand_order": hand_order}),
                 "demos_per_family": per_family, "gnn": None if gnn_path is None else Path(gnn_path).name,
                 **({} if init is None else {"init": file_sha256(init), "train_blocks": train_blocks}),
-                **({"relabel": True} if relabel else {}), **({"reworded": reworded} if reworded else {}),
+                **({"relabel": True} if relabel else {}),
+                **({"cross_family": True} if cross_family else {}), **({"reworded": reworded} if reworded else {}),
                 **({"particles": True} if particles else {}),
                 **({"landmark_offsets": landmark_offsets} if landmark_offsets else {})}
 
@@ -405,7 +407,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 "text_encoder_name": encoder.name, "validation": metrics, "training_samples": len(train_samples),
                 "relabelled_samples": len(train_samples) - len(observed),
                 "validation_samples": len(validation_samples), "variants": variants, "paraphrase": paraphrase, "rotation": rotation,
-                "hand_order": hand_order, **({"reworded": reworded} if reworded else {}),
+                "hand_order": hand_order, **({"cross_family": True} if cross_family else {}),
+                **({"reworded": reworded} if reworded else {}),
                 **({"particles": True} if particles else {}),
                 **({"landmark_offsets": landmark_offsets} if landmark_offsets else {}), "loop": asdict(loop),
                 "seconds": round(training_s, 1), "preparation_seconds": round(prepared_s, 1), "threads": threads,

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tasks.camera import CameraInfo, visible_point_cloud
+from tasks.families import SubTask
 from training.demos import Demonstration
 
 VALIDATION_EVERY = 10      # by default instances i with i % 10 == 9 are held out, in every family
@@ -54,6 +55,12 @@ class Sample:
     grasped_vertex: np.ndarray  # (2,) the oracle's vertices
     relabelled: bool = False    # another seen sub-task's oracle action from this state (relabelled_samples)
     landmark_px: np.ndarray | None = None   # (M, 2) the visible graspable landmarks (graspable_landmarks)
+    subtask_family: str | None = None   # the family `subtask` belongs to, where not the cloth's (cross_family_samples)
+
+    @property
+    def instruction_family(self) -> str:
+        """The family whose sub-task the instruction names (its phrasings are that family's)."""
+        return self.subtask_family or self.family
 
 
 # A keypoint is covered when every pixel around it sees cloth more than this above it: the flat cloth is
@@ -81,16 +88,21 @@ def visible_landmarks_px(demo: Demonstration, step: int) -> np.ndarray:
     coming from above can take them (a pick near one is meant to take it exactly, whatever the words)."""
     from tasks.families import get_family
 
-    camera, depth = demo.camera, demo.depth_m[step]
     names = graspable_landmarks(get_family(demo.family).cloth_kind)
     points = demo.particles[step][[demo.keypoints[n] for n in names]].astype(np.float64)
+    return demo.camera.world_to_pixel(points)[on_top(demo, step, points)]
+
+
+def on_top(demo: Demonstration, step: int, points: np.ndarray) -> np.ndarray:
+    """(M,) whether each cloth point (world metres) lies on the top surface before `step`: not covered,
+    i.e. some pixel around it sees no cloth more than LANDMARK_COVER_M above it."""
+    camera, depth = demo.camera, demo.depth_m[step]
     uv = camera.world_to_pixel(points)
     around = np.arange(-1, 2)
     cols = np.clip(np.rint(uv[:, 0]).astype(int)[:, None, None] + around[None, None, :], 0, camera.width - 1)
     rows = np.clip(np.rint(uv[:, 1]).astype(int)[:, None, None] + around[None, :, None], 0, camera.height_px - 1)
     lowest_surface_depth = depth[rows, cols].reshape(len(points), -1).max(axis=1)   # a corner's pixel may be the table's
-    visible = lowest_surface_depth >= camera.position[2] - points[:, 2] - LANDMARK_COVER_M
-    return uv[visible]
+    return lowest_surface_depth >= camera.position[2] - points[:, 2] - LANDMARK_COVER_M
 
 
 def is_validation(instance: int, every: int = VALIDATION_EVERY) -> bool:
@@ -116,50 +128,109 @@ def relabelled_samples(demo: Demonstration) -> list[Sample]:
     demonstration's particles, read with one seen phrasing of S' (drawn by a generator seeded by the
     instance and step). Only seen sub-tasks and seen phrasings, so no evaluated split leaks in; there is no
     observation after a relabelled step, so the success classifier never sees one."""
-    from tasks.cloth import ClothMesh
-    from tasks.env import scripted_pick_place
     from tasks.families import get_family
-    from tasks.instructions import instructions_for
 
     family = get_family(demo.family)
-    outline = ClothMesh(family.cloth_kind, demo.rest_positions, demo.triangles, demo.keypoints, 0.0).outline_vertices()
+    outline = _outline(demo)
     out = []
     for t in demo.policy_steps():
         current = family.subtasks[demo.subtask[t]]
         k = sum(name == current.id for name in demo.subtask[:t])
         started = set(demo.subtask[:t]) | {current.id}
         actions = {current.steps[k]}
-        keypoints = {name: demo.particles[t][index].astype(np.float64) for name, index in demo.keypoints.items()}
         for other in sorted(family.subtasks.values(), key=lambda s: s.id):
             if (other.role != "seen" or other.id in started or other.two_handed != current.two_handed
                     or len(other.steps) <= k or other.steps[:k] != current.steps[:k] or other.steps[k] in actions):
                 continue
             actions.add(other.steps[k])
-            pick, place = np.full((2, 3), np.nan), np.full((2, 3), np.nan)
-            vertex = np.full(2, -1, dtype=np.int32)
-            for hand, move in enumerate(other.steps[k]):
-                action = scripted_pick_place(keypoints, move, demo.keypoints[move.target] in outline)
-                pick[hand], place[hand], vertex[hand] = action.pick, action.place, demo.keypoints[move.pick]
-            phrasings = instructions_for(demo.family, other.id, "seen")
-            rng = np.random.default_rng([demo.instance, t, len(out)])
-            out.append(Sample(demo.family, demo.instance, t, demo.camera, demo.depth_m[t], demo.mask[t], None, None,
-                              phrasings[int(rng.integers(len(phrasings)))].text, demo.rotation_deg, other.id,
-                              demo.camera.world_to_pixel(pick), demo.camera.world_to_pixel(place),
-                              len(other.steps[k]) == 2, k == len(other.steps) - 1, demo.particles[t], vertex, relabelled=True,
-                              landmark_px=visible_landmarks_px(demo, t)))
+            out.append(_oracle_label(demo, t, outline, demo.family, other, k, len(out)))
     return out
 
 
-def split_samples(demos: Iterable[Demonstration], every: int = VALIDATION_EVERY,
-                  relabel: bool = False) -> tuple[list[Sample], list[Sample]]:
+# A keypoint within this of where it lay before the first fold has not been folded (flaps move 10 cm+).
+UNMOVED_M = 0.01
+
+
+def cross_family_samples(demo: Demonstration) -> list[Sample]:
+    """The demonstration's states labelled with the first fold of the seen sub-tasks of the *other* families
+    folding the same cloth, where that fold's keypoints have not moved yet: a corner-fold state, its bottom-
+    right corner and top-left corner still where they lay, is also the state before "fold the bottom right
+    corner to the top left corner, then ..." (a seen triangle). Within one family a corner's words go with
+    few states (the corner fold's seen sub-tasks never name the bottom-right corner); across the two towel
+    families every corner is named in both kinds of state. Only seen sub-tasks and their seen phrasings,
+    labelled by the oracle's rule on the demonstration's particles, so no evaluated split leaks in (the
+    corner fold's unseen task, the bottom-right corner to the centre, is never an action here: a triangle
+    fold puts it on the far corner, which must not have moved). No observation after, as relabelled_samples."""
+    from tasks.families import get_family
+    from tasks.names import FAMILY_IDS
+
+    cloth_kind = get_family(demo.family).cloth_kind
+    outline = _outline(demo)
+    start = demo.particles[0]
+    out = []
+    for other_family in FAMILY_IDS:
+        family = get_family(other_family)
+        if other_family == demo.family or family.cloth_kind != cloth_kind:
+            continue
+        for t in demo.policy_steps():
+            actions = set()
+            for subtask in sorted(family.subtasks.values(), key=lambda s: s.id):
+                step = subtask.steps[0]
+                if subtask.role != "seen" or step in actions:
+                    continue
+                names = {n for move in step for n in (move.pick, move.target)}
+                moved = max(np.linalg.norm(demo.particles[t][demo.keypoints[n]] - start[demo.keypoints[n]]) for n in names)
+                picks = demo.particles[t][[demo.keypoints[move.pick] for move in step]].astype(np.float64)
+                if moved > UNMOVED_M or not on_top(demo, t, picks).all():
+                    continue
+                actions.add(step)
+                out.append(_oracle_label(demo, t, outline, other_family, subtask, 0, len(out)))
+    return out
+
+
+def _outline(demo: Demonstration) -> frozenset[int]:
+    from tasks.cloth import ClothMesh
+    from tasks.families import get_family
+
+    kind = get_family(demo.family).cloth_kind
+    return ClothMesh(kind, demo.rest_positions, demo.triangles, demo.keypoints, 0.0).outline_vertices()
+
+
+def _oracle_label(demo: Demonstration, t: int, outline: frozenset[int], family: str, subtask: SubTask, k: int,
+                  draw: int) -> Sample:
+    """The state before step `t` labelled with step `k` of `family`'s `subtask` (the oracle's rule on the
+    particles), read with one of its seen phrasings drawn by a generator seeded by instance, step and `draw`."""
+    from tasks.env import scripted_pick_place
+    from tasks.instructions import instructions_for
+
+    keypoints = {name: demo.particles[t][index].astype(np.float64) for name, index in demo.keypoints.items()}
+    moves = subtask.steps[k]
+    pick, place = np.full((2, 3), np.nan), np.full((2, 3), np.nan)
+    vertex = np.full(2, -1, dtype=np.int32)
+    for hand, move in enumerate(moves):
+        action = scripted_pick_place(keypoints, move, demo.keypoints[move.target] in outline)
+        pick[hand], place[hand], vertex[hand] = action.pick, action.place, demo.keypoints[move.pick]
+    phrasings = instructions_for(family, subtask.id, "seen")
+    rng = np.random.default_rng([demo.instance, t, draw])
+    return Sample(demo.family, demo.instance, t, demo.camera, demo.depth_m[t], demo.mask[t], None, None,
+                  phrasings[int(rng.integers(len(phrasings)))].text, demo.rotation_deg, subtask.id,
+                  demo.camera.world_to_pixel(pick), demo.camera.world_to_pixel(place), len(moves) == 2,
+                  k == len(subtask.steps) - 1, demo.particles[t], vertex, relabelled=True,
+                  landmark_px=visible_landmarks_px(demo, t), subtask_family=None if family == demo.family else family)
+
+
+def split_samples(demos: Iterable[Demonstration], every: int = VALIDATION_EVERY, relabel: bool = False,
+                  cross_family: bool = False) -> tuple[list[Sample], list[Sample]]:
     """(training, validation) samples, every `every`-th instance held out, so no cloth is in both; with
-    `relabel`, the training samples also hold `relabelled_samples` (validation stays the oracle's own steps)."""
+    `relabel`, the training samples also hold `relabelled_samples`, with `cross_family` the
+    `cross_family_samples` (validation stays the oracle's own steps)."""
     train, validation = [], []
     for demo in demos:
         if is_validation(demo.instance, every):
             validation.extend(samples_of(demo))
         else:
-            train.extend(samples_of(demo) + (relabelled_samples(demo) if relabel else []))
+            train.extend(samples_of(demo) + (relabelled_samples(demo) if relabel else [])
+                         + (cross_family_samples(demo) if cross_family else []))
     if not train or not validation:
         raise ValueError(f"{len(train)} training and {len(validation)} validation samples: every {every}th "
                          f"instance is held out, so each family needs at least {every} demonstrations")
