@@ -24,12 +24,15 @@ from __future__ import annotations
 import functools
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from tasks.camera import CameraInfo, visible_point_cloud
-from tasks.families import SubTask
 from training.demos import Demonstration
+
+if TYPE_CHECKING:
+    from tasks.families import SubTask
 
 VALIDATION_EVERY = 10      # by default instances i with i % 10 == 9 are held out, in every family
 
