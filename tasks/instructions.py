@@ -126,8 +126,8 @@ _TEMPLATES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
         ("Make a triangle by folding {first} over to {first_target}, then do the same with {second}.",
          "First take {first} across to {first_target}; after that, take {second} across to {second_target}.",
          "Lay {first} on top of {first_target} and follow with {second} on {second_target}.",
-         # Says which corner is lifted: "a diagonal starting at the bottom left" (the sentence until stop
-         # 38) also reads as the crease line through that corner, which lifts one of the other two.
+         # Says which corner is lifted: "a diagonal starting at the bottom left" (the sentence until
+         # 2026-12-24) names the crease line through that corner, which lifts one of the other two.
          "Crease the {cloth} along a diagonal by lifting {first_from} corner onto the opposite one, "
          "then along the other diagonal by lifting {second_from} corner onto its opposite.")),
     "half": (
