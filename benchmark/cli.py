@@ -169,6 +169,9 @@ def _parser() -> argparse.ArgumentParser:
     trainer.add_argument("--place-given-pick", action="store_true",
                          help="the place head also sees every patch's displacement from its hand's pick "
                               "(on in the shipped checkpoints, fine-tuned with it; docs/learned_policies.md)")
+    trainer.add_argument("--pick-reads-text", action="store_true",
+                         help="the pick candidates read the instruction's tokens (one cross-attention) before "
+                              "they are scored (docs/learned_policies.md)")
     trainer.add_argument("--precision", default="auto", choices=("auto", "bf16", "float32"),
                          help="auto (default): bf16 autocast where the CPU computes bf16 natively (AVX512-BF16, "
                               "AMX), float32 elsewhere, where emulated bf16 is about 10x slower")
@@ -458,7 +461,8 @@ def _train(args: argparse.Namespace, command: str) -> int:
                                 batch_size=args.batch_size, lr=args.lr, seed=args.seed, threads=args.threads,
                                 demos=args.demos, holdout_every=args.holdout_every, paraphrase=args.paraphrase,
                                 rotation=args.rotation, hand_order=args.hand_order,
-                                place_given_pick=args.place_given_pick, precision=args.precision,
+                                place_given_pick=args.place_given_pick, pick_reads_text=args.pick_reads_text,
+                                precision=args.precision,
                                 init=args.init, train_blocks=args.train_blocks, relabel=args.relabel,
                                 cross_family=args.cross_family,
                                 reworded=args.reworded, particles=args.particles,

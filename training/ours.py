@@ -287,13 +287,15 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                batch_size: int = 32, lr: float = 3e-4, seed: int = 0,
                threads: int = 2, demos: int | None = None, holdout_every: int = 10, paraphrase: bool = True,
                rotation: str = "pose-range", hand_order: str = "oracle", place_given_pick: bool = False,
+               pick_reads_text: bool = False,
                precision: str = "auto", init: str | None = None, train_blocks: int | None = None,
                relabel: bool = False, cross_family: bool = False, reworded: float = 0.0, particles: bool = False,
                landmark_offsets: float = 0.0, quiet: bool = False, command: str = "") -> dict[str, Any]:
     """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png).
 
-    `init`: start from this checkpoint's weights (the same configuration, but for the kind of place head,
-    which then starts afresh; its frozen edge GNN too) instead of a fresh network. `train_blocks` (with
+    `init`: start from this checkpoint's weights (the same configuration, but for the kind of place head
+    and the pick's text reader, `pick_reads_text`, which then start afresh; its frozen edge GNN too)
+    instead of a fresh network. `train_blocks` (with
     `init`): train only the last N encoder blocks (0: none) and the heads; the frozen part's output is
     computed once per training row, so an epoch costs the trained part only. `relabel`: train on
     training.samples.relabelled_samples too (other seen sub-tasks' oracle actions from the same states);
@@ -326,7 +328,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     started = time.perf_counter()
     encoder = load_text_encoder(text_encoder, text_weights)
     config = replace(preset(config_name, use_graph), text_encoder=text_encoder, text_width=encoder.width,
-                     text_tokens=encoder.max_tokens, place_given_pick=place_given_pick)
+                     text_tokens=encoder.max_tokens, place_given_pick=place_given_pick,
+                     pick_reads_text=pick_reads_text)
     files = dataset_files(data)
     demonstrations = [d for path in files for d in read_demonstrations(path, demos)]
     per_family = {f: sum(d.family == f for d in demonstrations) for f in dict.fromkeys(d.family for d in demonstrations)}
@@ -387,6 +390,9 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     log = train(model, len(train_tensors), loss_fn,
                 lambda: evaluate_actions(model, validation_tensors, validation_samples, 1),
                 loop, out_path.with_suffix(".state"), out_path.with_suffix(".log.jsonl"), identity, quiet)
+    # The training rows (with a frozen prefix, every row's cached tokens: most of a fine-tuning's memory)
+    # are not needed past here; freed before the classifiers' inputs are built beside them.
+    del train_tensors
     model.eval()
     round_to_half(model)
     observed = [s for s in train_samples if not s.relabelled]   # a relabelled step has no observation after it
@@ -422,26 +428,30 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     return metadata
 
 
+#: Options of a head that a fine-tuning may switch, each with the module that then starts afresh.
+SWITCHABLE_HEADS = {"place_given_pick": "place_head", "pick_reads_text": "pick_reader"}
+
+
 def _initial_model(path: str, config: OursConfig, train_blocks: int | None) -> OursModel:
-    """The network of checkpoint `path` (to fine-tune), checked against the configuration asked for; a place
-    head of the other kind (`place_given_pick`) is the one thing that may differ, and it starts afresh."""
+    """The network of checkpoint `path` (to fine-tune), checked against the configuration asked for; the
+    kind of place head (`place_given_pick`) and the pick's text reader (`pick_reads_text`) may differ, and
+    a head so switched starts afresh."""
     from policies.learned.ours.modeling import build_model, read_checkpoint
 
     payload = read_checkpoint(path)
     theirs, ours = payload["config"], config.to_dict()
-    differing = sorted(k for k in ours if k != "place_given_pick" and theirs.get(k) != ours[k])
+    differing = sorted(k for k in ours if k not in SWITCHABLE_HEADS and theirs.get(k) != ours[k])
     if differing:
         raise ValueError(f"--init {path} holds another network: {', '.join(f'{k} {theirs.get(k)!r} (asked {ours[k]!r})' for k in differing)}")
     if train_blocks is not None and not 0 <= train_blocks <= config.depth:
         raise ValueError(f"--train-blocks must be between 0 (the heads alone) and the encoder's depth {config.depth}, "
                          f"got {train_blocks}")
-    if bool(theirs.get("place_given_pick")) == config.place_given_pick:
-        return build_model(payload, path)
-    return build_model(payload, path, config, fresh="place_head")
+    fresh = tuple(module for option, module in SWITCHABLE_HEADS.items() if bool(theirs.get(option)) != ours[option])
+    return build_model(payload, path, config, fresh) if fresh else build_model(payload, path)
 
 
 #: What a fine-tuning with frozen first blocks trains besides the last blocks: the final norm and the action heads.
-FINE_TUNED_HEADS = ("encoder.norm.", "pick_head.", "place_head.", "two_handed.")
+FINE_TUNED_HEADS = ("encoder.norm.", "pick_reader.", "pick_head.", "place_head.", "two_handed.")
 
 
 def _trained_in_fine_tuning(name: str, frozen_blocks: int) -> bool:

@@ -5,8 +5,10 @@
 - :class:`PointHead`: where to act, over a set of candidate tokens that each stand at a known pixel
   (graph nodes, image patches): one logit per candidate and hand, plus a sub-candidate offset in pixels,
   so that the chosen point is as precise as the regression, not as coarse as the candidates;
-- :class:`RelativePointHead`: the same, with each hand's candidates also told where they lie relative to
-  a given point of that hand (the place relative to its pick, as Transporter networks and CLIPort
+- :class:`TextReader`: candidate tokens reading the instruction's tokens (cross-attention) before a
+  head scores them, so a word can choose a candidate directly rather than only through the encoder;
+- :class:`RelativePointHead`: a PointHead whose candidates are also told where they lie relative to a
+  given point of their hand (the place relative to its pick, as Transporter networks and CLIPort
   condition the place on the pick);
 - :func:`fourier_features`: continuous pixel positions as features (for tokens that are not on a grid);
 - :func:`point_loss` and :func:`landmark_offset_loss`: what the heads learn from.
@@ -46,6 +48,31 @@ class Block(nn.Module):
     def forward(self, x: torch.Tensor, key_padding: torch.Tensor | None = None) -> torch.Tensor:
         x = x + self.attention(self.norm1(x), key_padding)
         return x + self.mlp(self.norm2(x))
+
+
+class TextReader(nn.Module):
+    """Pre-LN cross-attention from candidate tokens (B, C, D) into text tokens (B, T, D), added to the
+    candidates. Its output projection starts at zero, so a reader added to a trained network leaves that
+    network's outputs as they were until it is trained."""
+
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.norm_query, self.norm_text = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.query = nn.Linear(dim, dim, bias=False)
+        self.key_value = nn.Linear(dim, 2 * dim, bias=False)
+        self.out = nn.Linear(dim, dim)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, candidates: torch.Tensor, text: torch.Tensor, text_padding: torch.Tensor) -> torch.Tensor:
+        """`text_padding` (B, T) is True on text tokens to ignore (at least one must be kept per row)."""
+        batch, count, dim = candidates.shape
+        per_head = dim // self.heads
+        q = self.query(self.norm_query(candidates)).view(batch, count, self.heads, per_head).transpose(1, 2)
+        k, v = self.key_value(self.norm_text(text)).view(batch, -1, 2, self.heads, per_head).permute(2, 0, 3, 1, 4)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=~text_padding[:, None, None, :])
+        return candidates + self.out(y.transpose(1, 2).reshape(batch, count, dim))
 
 
 class Encoder(nn.Module):

@@ -49,6 +49,11 @@ class OursConfig:
     # presets, since trained from nothing it has not paid (docs/learned_policies.md). A checkpoint without
     # the key reads as off.
     place_given_pick: bool = False
+    # The pick candidates (graph nodes, or patches without the graph) read the instruction's encoded tokens
+    # through one cross-attention before they are scored (blocks.TextReader; `bench train
+    # --pick-reads-text`): the words can then choose a candidate directly. A checkpoint without the key
+    # reads as off.
+    pick_reads_text: bool = False
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> "OursConfig":

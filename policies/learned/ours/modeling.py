@@ -6,8 +6,8 @@ Tokens, in this order, each set led by a learned head token and tagged with its 
   graph  (`ours` only) the visible graph's nodes: the frozen edge GNN's node features, projected, plus
          Fourier features of the node's pixel, so graph and image tokens share one frame (the paper's
          graph tokens have no positions; ours need them to say where a node is to sub-node precision).
-A pre-LN Transformer encoder mixes them. `PointHead`s choose the pick over graph nodes (or patches) and
-the place over patches, each with a regressed offset (with `place_given_pick`, the place sees every
+A pre-LN Transformer encoder mixes them. `PointHead`s choose the pick over graph nodes (or patches; with
+`pick_reads_text` the candidates first read the text tokens, `TextReader`) and the place over patches, each with a regressed offset (with `place_given_pick`, the place sees every
 patch's displacement from its hand's pick: the pick the network chose, or in training the oracle's);
 small MLPs over the head tokens say whether both hands act (`two_handed`), whether this action
 completes the instruction (`completes`) and, the paper's success classifier, whether the observed cloth
@@ -27,7 +27,7 @@ from torch import nn
 
 from policies.base import PolicyLoadError, PolicyOutput
 from policies.learned.ours.configuration import CHECKPOINT_FORMAT, OursConfig
-from policies.shared.blocks import Encoder, PointHead, RelativePointHead, choose_points, fourier_features
+from policies.shared.blocks import Encoder, PointHead, RelativePointHead, TextReader, choose_points, fourier_features
 from policies.shared.graph import visible_graph
 from policies.shared.observation import image_input, lift_pixel
 from tasks.camera import CameraInfo
@@ -79,6 +79,8 @@ class OursModel(nn.Module):
             self.node_positions = nn.Linear(4 * FOURIER_BANDS, dim)
         self.encoder = Encoder(dim, config.depth, config.heads, config.mlp_ratio)
         self.pick_head = PointHead(dim)
+        if config.pick_reads_text:
+            self.pick_reader = TextReader(dim, config.heads)
         self.place_head = RelativePointHead(dim, config.image_size) if config.place_given_pick else PointHead(dim)
         heads = 3 if config.use_graph else 2
         self.two_handed = nn.Sequential(nn.LayerNorm(heads * dim), nn.Linear(heads * dim, 1))
@@ -144,11 +146,12 @@ class OursModel(nn.Module):
         anchors = self.anchors.expand(batch, -1, -1)
         patch_valid = torch.ones(batch, anchors.shape[1], dtype=torch.bool, device=tokens.device)
         if self.config.use_graph:
-            pick_logits, pick_offsets = self.pick_head(tokens[:, image_end + 1:])
-            pick_anchors, pick_valid = node_uv, node_valid
+            candidates, pick_anchors, pick_valid = tokens[:, image_end + 1:], node_uv, node_valid
         else:
-            pick_logits, pick_offsets = self.pick_head(patch_tokens)
-            pick_anchors, pick_valid = anchors, patch_valid
+            candidates, pick_anchors, pick_valid = patch_tokens, anchors, patch_valid
+        if self.config.pick_reads_text:
+            candidates = self.pick_reader(candidates, tokens[:, 1:text_end], padding[:, 1:text_end])
+        pick_logits, pick_offsets = self.pick_head(candidates)
         if self.config.place_given_pick:
             if pick_px is None:
                 pick_px = choose_points(pick_logits.float(), pick_offsets.float(), pick_anchors, pick_valid).detach()
@@ -289,9 +292,10 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
 
 
 def build_model(payload: dict[str, Any], path: str | Path = "<memory>", config: OursConfig | None = None,
-                fresh: str | None = None) -> OursModel:
-    """The network a checkpoint describes, with its weights; with `config` and `fresh` (a module name such as
-    "place_head"), a network of `config` that takes every weight but that module's, which starts afresh."""
+                fresh: tuple[str, ...] = ()) -> OursModel:
+    """The network a checkpoint describes, with its weights; with `config` and `fresh` (module names such as
+    "place_head"), a network of `config` that takes every weight but those modules', which start afresh
+    (or are left out where `config` has no such module)."""
     try:
         config = config or OursConfig.from_dict(payload["config"])
         gnn = None
@@ -300,10 +304,11 @@ def build_model(payload: dict[str, Any], path: str | Path = "<memory>", config: 
 
             gnn = EdgeGNN(**payload["gnn_config"])
         model = OursModel(config, gnn)
+        prefixes = tuple(f"{name}." for name in fresh)
         state = {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()
-                 if fresh is None or not k.startswith(fresh + ".")}
-        missing, unexpected = model.load_state_dict(state, strict=fresh is None)
-        if unexpected or any(not k.startswith(f"{fresh}.") for k in missing):
+                 if not (prefixes and k.startswith(prefixes))}
+        missing, unexpected = model.load_state_dict(state, strict=not fresh)
+        if unexpected or any(not k.startswith(prefixes) for k in missing):
             raise RuntimeError(f"missing keys {missing}, unexpected keys {unexpected}")
     except (KeyError, TypeError, ValueError, RuntimeError) as error:
         raise PolicyLoadError(f"checkpoint {path} does not fit the network it describes: "
