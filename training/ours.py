@@ -447,7 +447,7 @@ def _initial_model(path: str, config: OursConfig, train_blocks: int | None) -> O
         raise ValueError(f"--train-blocks must be between 0 (the heads alone) and the encoder's depth {config.depth}, "
                          f"got {train_blocks}")
     fresh = tuple(module for option, module in SWITCHABLE_HEADS.items() if bool(theirs.get(option)) != ours[option])
-    return build_model(payload, path, config, fresh) if fresh else build_model(payload, path)
+    return build_model(payload, path, config, fresh)
 
 
 #: What a fine-tuning with frozen first blocks trains besides the last blocks: the final norm and the action heads.

@@ -7,7 +7,8 @@ Tokens, in this order, each set led by a learned head token and tagged with its 
          Fourier features of the node's pixel, so graph and image tokens share one frame (the paper's
          graph tokens have no positions; ours need them to say where a node is to sub-node precision).
 A pre-LN Transformer encoder mixes them. `PointHead`s choose the pick over graph nodes (or patches; with
-`pick_reads_text` the candidates first read the text tokens, `TextReader`) and the place over patches, each with a regressed offset (with `place_given_pick`, the place sees every
+`pick_reads_text` the candidates first read the text tokens, `TextReader`) and the place over patches,
+each with a regressed offset (with `place_given_pick`, the place sees every
 patch's displacement from its hand's pick: the pick the network chose, or in training the oracle's);
 small MLPs over the head tokens say whether both hands act (`two_handed`), whether this action
 completes the instruction (`completes`) and, the paper's success classifier, whether the observed cloth
