@@ -306,34 +306,37 @@ def test_the_place_is_told_its_hand_s_pick() -> None:
     assert OursConfig.from_dict({k: v for k, v in TINY.to_dict().items() if k != "place_given_pick"}).place_given_pick is False
 
 
-def test_the_pick_s_text_reader_starts_as_nothing_and_reads_only_the_kept_words() -> None:
+@pytest.mark.parametrize("option, reader, reads, unread", [("pick_reads_text", "pick_reader", "pick_logits", "place_logits"),
+                                                           ("place_reads_text", "place_reader", "place_logits", "pick_logits")])
+def test_a_text_reader_starts_as_nothing_and_reads_only_the_kept_words(option: str, reader: str, reads: str,
+                                                                        unread: str) -> None:
     from dataclasses import replace
 
     from policies.learned.ours.modeling import build_model
 
     torch.manual_seed(0)
     plain = OursModel(TINY).eval()
-    reading = replace(TINY, pick_reads_text=True)
+    reading = replace(TINY, **{option: True})
     added = build_model({"config": TINY.to_dict(), "state_dict": plain.state_dict()}, config=reading,
-                        fresh=("pick_reader",)).eval()
+                        fresh=(reader,)).eval()
     batch = {"image": torch.rand(1, 2, 224, 224), "text": torch.rand(1, 32, 384), "text_mask": torch.ones(1, 32, dtype=torch.bool)}
     batch["text_mask"][:, 12:] = False
     with torch.inference_mode():
         # A reader added to a trained network leaves its outputs as they were (its projection starts at zero).
         before, after = plain(**batch), added(**batch)
         assert all(torch.equal(before[k], after[k]) for k in ("pick_logits", "pick_offsets", "place_logits"))
-        torch.nn.init.normal_(added.pick_reader.out.weight, std=0.5)
+        torch.nn.init.normal_(getattr(added, reader).out.weight, std=0.5)
         read = added(**batch)
-        assert not torch.allclose(read["pick_logits"], before["pick_logits"])
-        assert torch.equal(read["place_logits"], before["place_logits"])   # the place does not read through it
+        assert not torch.allclose(read[reads], before[reads])
+        assert torch.equal(read[unread], before[unread])   # the other head does not read through it
         # Words masked out change nothing.
         batch["text"][:, 12:] += 1.0
-        assert torch.equal(added(**batch)["pick_logits"], read["pick_logits"])
+        assert torch.equal(added(**batch)[reads], read[reads])
     # And it can be dropped again; checkpoints written before the option read as without it.
     dropped = build_model({"config": reading.to_dict(), "state_dict": added.state_dict()}, config=TINY,
-                          fresh=("pick_reader",))
-    assert not hasattr(dropped, "pick_reader")
-    assert OursConfig.from_dict({k: v for k, v in TINY.to_dict().items() if k != "pick_reads_text"}).pick_reads_text is False
+                          fresh=(reader,))
+    assert not hasattr(dropped, reader)
+    assert OursConfig.from_dict({k: v for k, v in TINY.to_dict().items() if k != option}).to_dict()[option] is False
 
 
 def _train(demos: Path, out: Path, epochs: int = 1) -> dict:
@@ -469,14 +472,17 @@ def test_a_fine_tuning_trains_only_the_last_blocks_and_the_heads(demos: Path, ch
     trained = ("encoder.blocks.3.", "encoder.norm.", "pick_head.", "place_head.", "two_handed.", "success.", "completes.")
     assert all(k.startswith(trained) for k in changed), sorted(changed)
     assert meta["init"]["sha256"] == file_sha256(checkpoint) and meta["train_blocks"] == 1
-    # The heads alone, with a place head of the other kind (not told its pick) and a text reader before the
-    # pick, both starting afresh and both trained.
+    # The heads alone, with a place head of the other kind (not told its pick) and text readers before the
+    # pick and the place, all starting afresh and all trained.
     heads = tmp_path / "heads.pt"
     train_ours(str(demos), str(heads), use_graph=False, epochs=1, variants=1, batch_size=8, threads=1,
-               holdout_every=3, init=str(checkpoint), train_blocks=0, pick_reads_text=True, quiet=True)
+               holdout_every=3, init=str(checkpoint), train_blocks=0, pick_reads_text=True, place_reads_text=True,
+               quiet=True)
     payload = read_checkpoint(heads)
     assert payload["config"]["place_given_pick"] is False and "place_head.out.1.weight" not in payload["state_dict"]
-    assert payload["config"]["pick_reads_text"] is True and payload["state_dict"]["pick_reader.out.weight"].abs().sum() > 0
+    for reader in ("pick", "place"):
+        assert payload["config"][f"{reader}_reads_text"] is True
+        assert payload["state_dict"][f"{reader}_reader.out.weight"].abs().sum() > 0
     assert all(torch.equal(before[k], payload["state_dict"][k]) for k in before if k.startswith("encoder.blocks."))
     # A fine-tuning of that fine-tuning records the whole chain.
     again = train_ours(str(demos), str(tmp_path / "again.pt"), use_graph=False, epochs=1, variants=1, batch_size=8,

@@ -50,18 +50,24 @@ class Tensors:
         self.rows, self.text, self.text_mask = rows, text, text_mask
 
     def __len__(self) -> int:
-        return len(self.rows["image"])
+        return len(self.rows["text_index"])
 
     def cache_prefix(self, model: OursModel, blocks: int, chunk: int = 64) -> None:
         """Every row's tokens after the network's first `blocks` (frozen) encoder blocks, kept in float32 so
-        that training on them is training on the full network's own activations."""
-        tokens, padding = [], []
+        that training on them is training on the full network's own activations. They replace the inputs
+        they were computed from (`inputs` no longer serves these rows): the cached tokens are most of a
+        fine-tuning's memory, so they are written in place, never held twice."""
+        prefix = padding = None
         with torch.no_grad():
             for index in torch.arange(len(self)).split(chunk):
                 t, p = model.embed(**self.inputs(index), blocks=blocks)
-                tokens.append(t.float())
-                padding.append(p)
-        self.rows["prefix"], self.rows["padding"] = torch.cat(tokens), torch.cat(padding)
+                if prefix is None:
+                    prefix = torch.empty((len(self), *t.shape[1:]), dtype=torch.float32)
+                    padding = torch.empty((len(self), *p.shape[1:]), dtype=torch.bool)
+                prefix[index], padding[index] = t.float(), p
+        for name in ("image", "node_features"):
+            self.rows.pop(name, None)
+        self.rows["prefix"], self.rows["padding"] = prefix, padding
 
     def inputs(self, index: torch.Tensor) -> dict[str, torch.Tensor]:
         rows = self.rows
@@ -287,17 +293,17 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                batch_size: int = 32, lr: float = 3e-4, seed: int = 0,
                threads: int = 2, demos: int | None = None, holdout_every: int = 10, paraphrase: bool = True,
                rotation: str = "pose-range", hand_order: str = "oracle", place_given_pick: bool = False,
-               pick_reads_text: bool = False,
+               pick_reads_text: bool = False, place_reads_text: bool = False,
                precision: str = "auto", init: str | None = None, train_blocks: int | None = None,
                relabel: bool = False, cross_family: bool = False, reworded: float = 0.0, particles: bool = False,
                landmark_offsets: float = 0.0, quiet: bool = False, command: str = "") -> dict[str, Any]:
     """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png).
 
     `init`: start from this checkpoint's weights (the same configuration, but for the kind of place head
-    and the pick's text reader, `pick_reads_text`, which then start afresh; its frozen edge GNN too)
-    instead of a fresh network. `train_blocks` (with
-    `init`): train only the last N encoder blocks (0: none) and the heads; the frozen part's output is
-    computed once per training row, so an epoch costs the trained part only. `relabel`: train on
+    and the text readers, `pick_reads_text` and `place_reads_text`, which then start afresh; its frozen edge
+    GNN too) instead of a fresh network. `train_blocks` (with `init`): train only the last N encoder blocks
+    (0: none) and the heads; the frozen part's output is computed once per training row, so an epoch costs
+    the trained part only. `relabel`: train on
     training.samples.relabelled_samples too (other seen sub-tasks' oracle actions from the same states);
     `cross_family`: training.samples.cross_family_samples too (the other towel family's first folds).
     `reworded`: the fraction of paraphrased views whose instruction is reworded (training.rewording);
@@ -329,7 +335,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     encoder = load_text_encoder(text_encoder, text_weights)
     config = replace(preset(config_name, use_graph), text_encoder=text_encoder, text_width=encoder.width,
                      text_tokens=encoder.max_tokens, place_given_pick=place_given_pick,
-                     pick_reads_text=pick_reads_text)
+                     pick_reads_text=pick_reads_text, place_reads_text=place_reads_text)
     files = dataset_files(data)
     demonstrations = [d for path in files for d in read_demonstrations(path, demos)]
     per_family = {f: sum(d.family == f for d in demonstrations) for f in dict.fromkeys(d.family for d in demonstrations)}
@@ -429,13 +435,14 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
 
 
 #: Options of a head that a fine-tuning may switch, each with the module that then starts afresh.
-SWITCHABLE_HEADS = {"place_given_pick": "place_head", "pick_reads_text": "pick_reader"}
+SWITCHABLE_HEADS = {"place_given_pick": "place_head", "pick_reads_text": "pick_reader",
+                    "place_reads_text": "place_reader"}
 
 
 def _initial_model(path: str, config: OursConfig, train_blocks: int | None) -> OursModel:
     """The network of checkpoint `path` (to fine-tune), checked against the configuration asked for; the
-    kind of place head (`place_given_pick`) and the pick's text reader (`pick_reads_text`) may differ, and
-    a head so switched starts afresh."""
+    kind of place head (`place_given_pick`) and the text readers (`pick_reads_text`, `place_reads_text`) may
+    differ, and a head so switched starts afresh."""
     from policies.learned.ours.modeling import build_model, read_checkpoint
 
     payload = read_checkpoint(path)
@@ -451,7 +458,7 @@ def _initial_model(path: str, config: OursConfig, train_blocks: int | None) -> O
 
 
 #: What a fine-tuning with frozen first blocks trains besides the last blocks: the final norm and the action heads.
-FINE_TUNED_HEADS = ("encoder.norm.", "pick_reader.", "pick_head.", "place_head.", "two_handed.")
+FINE_TUNED_HEADS = ("encoder.norm.", "pick_reader.", "pick_head.", "place_reader.", "place_head.", "two_handed.")
 
 
 def _trained_in_fine_tuning(name: str, frozen_blocks: int) -> bool:

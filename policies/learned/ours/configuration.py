@@ -54,6 +54,9 @@ class OursConfig:
     # --pick-reads-text`): the words can then choose a candidate directly. A checkpoint without the key
     # reads as off.
     pick_reads_text: bool = False
+    # The same for the place: every image patch reads the text tokens before the place head scores it
+    # (`bench train --place-reads-text`; a reader of its own). Off in a checkpoint without the key.
+    place_reads_text: bool = False
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> "OursConfig":

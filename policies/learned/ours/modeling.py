@@ -7,9 +7,10 @@ Tokens, in this order, each set led by a learned head token and tagged with its 
          Fourier features of the node's pixel, so graph and image tokens share one frame (the paper's
          graph tokens have no positions; ours need them to say where a node is to sub-node precision).
 A pre-LN Transformer encoder mixes them. `PointHead`s choose the pick over graph nodes (or patches; with
-`pick_reads_text` the candidates first read the text tokens, `TextReader`) and the place over patches,
-each with a regressed offset (with `place_given_pick`, the place sees every
-patch's displacement from its hand's pick: the pick the network chose, or in training the oracle's);
+`pick_reads_text` the candidates first read the text tokens, `TextReader`) and the place over patches
+(with `place_reads_text`, read by a reader of their own), each with a regressed offset (with
+`place_given_pick`, the place sees every patch's displacement from its hand's pick: the pick the network
+chose, or in training the oracle's);
 small MLPs over the head tokens say whether both hands act (`two_handed`), whether this action
 completes the instruction (`completes`) and, the paper's success classifier, whether the observed cloth
 shows the instruction done (`success`).
@@ -82,6 +83,8 @@ class OursModel(nn.Module):
         self.pick_head = PointHead(dim)
         if config.pick_reads_text:
             self.pick_reader = TextReader(dim, config.heads)
+        if config.place_reads_text:
+            self.place_reader = TextReader(dim, config.heads)
         self.place_head = RelativePointHead(dim, config.image_size) if config.place_given_pick else PointHead(dim)
         heads = 3 if config.use_graph else 2
         self.two_handed = nn.Sequential(nn.LayerNorm(heads * dim), nn.Linear(heads * dim, 1))
@@ -150,8 +153,11 @@ class OursModel(nn.Module):
             candidates, pick_anchors, pick_valid = tokens[:, image_end + 1:], node_uv, node_valid
         else:
             candidates, pick_anchors, pick_valid = patch_tokens, anchors, patch_valid
+        text, text_padding = tokens[:, 1:text_end], padding[:, 1:text_end]
         if self.config.pick_reads_text:
-            candidates = self.pick_reader(candidates, tokens[:, 1:text_end], padding[:, 1:text_end])
+            candidates = self.pick_reader(candidates, text, text_padding)
+        if self.config.place_reads_text:
+            patch_tokens = self.place_reader(patch_tokens, text, text_padding)
         pick_logits, pick_offsets = self.pick_head(candidates)
         if self.config.place_given_pick:
             if pick_px is None:
