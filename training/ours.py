@@ -303,8 +303,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     and the text readers, `pick_reads_text` and `place_reads_text`, which then start afresh; its frozen edge
     GNN too) instead of a fresh network. `train_blocks` (with `init`): train only the last N encoder blocks
     (0: none) and the heads; the frozen part's output is computed once per training row, so an epoch costs
-    the trained part only. `relabel`: train on
-    training.samples.relabelled_samples too (other seen sub-tasks' oracle actions from the same states);
+    the trained part only. `relabel`: train on training.samples.relabelled_samples too (other seen
+    sub-tasks' oracle actions from the same states);
     `cross_family`: training.samples.cross_family_samples too (the other towel family's first folds).
     `reworded`: the fraction of paraphrased views whose instruction is reworded (training.rewording);
     `particles`: that rewording also gives verbs particles ("fold up") and ends on "and press it down".
