@@ -191,6 +191,10 @@ def _parser() -> argparse.ArgumentParser:
                          help="also label each state with the first folds of the other families folding the same "
                               "cloth, where their corners have not moved (a corner-fold state with a seen "
                               "triangle's first fold; training.samples.cross_family_samples)")
+    trainer.add_argument("--oracle-states", action="store_true",
+                         help="with --relabel or --cross-family: label the states before the oracle's unseen "
+                              "sub-tasks too (the flat T-shirt, before the oracle folds its left sleeve, with the "
+                              "right sleeve; training.samples.relabelled_states)")
     trainer.add_argument("--reworded", type=float, default=0.0, metavar="FRACTION",
                          help="reword this fraction of the paraphrased views' instructions (an opening, a closing, "
                               "dropped articles, another joiner; training.rewording; default 0)")
@@ -467,7 +471,7 @@ def _train(args: argparse.Namespace, command: str) -> int:
                                 place_given_pick=args.place_given_pick, pick_reads_text=args.pick_reads_text,
                                 place_reads_text=args.place_reads_text, precision=args.precision,
                                 init=args.init, train_blocks=args.train_blocks, relabel=args.relabel,
-                                cross_family=args.cross_family,
+                                cross_family=args.cross_family, oracle_states=args.oracle_states,
                                 reworded=args.reworded, particles=args.particles,
                                 landmark_offsets=args.landmark_offsets, quiet=args.quiet,
                                 command=command)

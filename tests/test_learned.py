@@ -160,6 +160,38 @@ def test_relabelled_samples_are_the_other_seen_subtasks_a_state_admits(demos: Pa
     assert any(s.relabelled for s in train) and not any(s.relabelled for s in validation)
 
 
+def test_oracle_states_add_the_states_before_the_oracle_s_unseen_subtasks(demos: Path) -> None:
+    from types import SimpleNamespace
+
+    from tasks.names import CORNERS
+    from training.samples import cross_family_samples, relabelled_samples, relabelled_states
+
+    # The T-shirt's flat state (before the oracle's unseen left sleeve) is added, its hem fold's is not;
+    # the trousers' only oracle step is the finishing waist fold.
+    tshirt = SimpleNamespace(family="tshirt", actor=["oracle", "policy", "oracle"],
+                             subtask=["left_sleeve", "right_sleeve", "hem_to_shoulders"])
+    assert relabelled_states(tshirt) == [1] and relabelled_states(tshirt, oracle_states=True) == [0, 1]
+    trousers = SimpleNamespace(family="trousers", actor=["policy", "oracle"], subtask=["left_fold", "waist_to_hem"])
+    assert relabelled_states(trousers, oracle_states=True) == [0]
+    added = 0
+    for demo in read_demonstrations(demo_path(demos, "corner")):
+        oracle_step = demo.actor.index("oracle")
+        assert demo.subtask[oracle_step] == "bottom_right"
+        plain, more = relabelled_samples(demo), relabelled_samples(demo, oracle_states=True)
+        assert [(s.step, s.subtask) for s in plain] == [(s.step, s.subtask) for s in more if s.step != oracle_step]
+        at_oracle = [s for s in more if s.step == oracle_step]
+        # the seen corners not yet begun, never the unseen bottom-right one the oracle is about to fold
+        assert sorted(s.subtask for s in at_oracle) == sorted(set(CORNERS) - set(demo.subtask[:oracle_step + 1]))
+        assert all(s.relabelled and s.after_depth is None for s in at_oracle)
+        added += len(at_oracle)
+        assert {s.step for s in cross_family_samples(demo, oracle_states=True)} <= {oracle_step, *demo.policy_steps()}
+    assert added
+    assert not any(s.step not in d.policy_steps() for d in read_demonstrations(demo_path(demos, "half"))
+                   for s in relabelled_samples(d, oracle_states=True))
+    with pytest.raises(ValueError, match="--relabel or --cross-family"):
+        split_samples(read_demonstrations(demo_path(demos, "half")), every=3, oracle_states=True)
+
+
 def test_cross_family_samples_are_the_other_towel_family_s_first_folds_of_unmoved_corners(demos: Path) -> None:
     from tasks.families import get_family
     from tasks.instructions import instructions_for

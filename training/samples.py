@@ -119,7 +119,21 @@ def samples_of(demo: Demonstration) -> list[Sample]:
             for t in demo.policy_steps()]
 
 
-def relabelled_samples(demo: Demonstration) -> list[Sample]:
+def relabelled_states(demo: Demonstration, oracle_states: bool = False) -> list[int]:
+    """The steps whose preceding states relabelling labels: the policy's, and with `oracle_states` also
+    those where the oracle does an unseen sub-task. These are the states an unseen-task episode gives the
+    policy, and no seen step starts from them: the T-shirt's unseen task starts from the flat T-shirt, while
+    every seen T-shirt sample shows the left sleeve folded already (the oracle folds it first). The
+    oracle's finishing folds (role "oracle": the T-shirt's hem, the trousers' waist) are left out; every
+    seen sub-task has begun by then."""
+    from tasks.families import get_family
+
+    subtasks = get_family(demo.family).subtasks
+    return [t for t, (actor, name) in enumerate(zip(demo.actor, demo.subtask))
+            if actor == "policy" or (oracle_states and name in subtasks and subtasks[name].role == "unseen")]
+
+
+def relabelled_samples(demo: Demonstration, oracle_states: bool = False) -> list[Sample]:
     """The demonstration's states labelled with what the oracle would do for other seen sub-tasks.
 
     A state before step k of sub-task S is also the state before step k of every seen sub-task S' whose
@@ -130,13 +144,14 @@ def relabelled_samples(demo: Demonstration) -> list[Sample]:
     One sample per distinct action, labelled by the oracle's own rule (tasks.env.scripted_pick_place) on the
     demonstration's particles, read with one seen phrasing of S' (drawn by a generator seeded by the
     instance and step). Only seen sub-tasks and seen phrasings, so no evaluated split leaks in; there is no
-    observation after a relabelled step, so the success classifier never sees one."""
+    observation after a relabelled step, so the success classifier never sees one. `oracle_states`: the
+    states before the oracle's steps too (relabelled_states)."""
     from tasks.families import get_family
 
     family = get_family(demo.family)
     outline = _outline(demo)
     out = []
-    for t in demo.policy_steps():
+    for t in relabelled_states(demo, oracle_states):
         current = family.subtasks[demo.subtask[t]]
         k = sum(name == current.id for name in demo.subtask[:t])
         started = set(demo.subtask[:t]) | {current.id}
@@ -154,7 +169,7 @@ def relabelled_samples(demo: Demonstration) -> list[Sample]:
 UNMOVED_M = 0.01
 
 
-def cross_family_samples(demo: Demonstration) -> list[Sample]:
+def cross_family_samples(demo: Demonstration, oracle_states: bool = False) -> list[Sample]:
     """The demonstration's states labelled with the first fold of the seen sub-tasks of the *other* families
     folding the same cloth, where that fold's keypoints have not moved yet: a corner-fold state, its bottom-
     right corner and top-left corner still where they lay, is also the state before "fold the bottom right
@@ -163,7 +178,8 @@ def cross_family_samples(demo: Demonstration) -> list[Sample]:
     families every corner is named in both kinds of state. Only seen sub-tasks and their seen phrasings,
     labelled by the oracle's rule on the demonstration's particles, so no evaluated split leaks in (the
     corner fold's unseen task, the bottom-right corner to the centre, is never an action here: a triangle
-    fold puts it on the far corner, which must not have moved). No observation after, as relabelled_samples."""
+    fold puts it on the far corner, which must not have moved). No observation after, as relabelled_samples;
+    `oracle_states` as there."""
     from tasks.families import get_family
     from tasks.names import FAMILY_IDS
 
@@ -175,7 +191,7 @@ def cross_family_samples(demo: Demonstration) -> list[Sample]:
         family = get_family(other_family)
         if other_family == demo.family or family.cloth_kind != cloth_kind:
             continue
-        for t in demo.policy_steps():
+        for t in relabelled_states(demo, oracle_states):
             actions = set()
             for subtask in sorted(family.subtasks.values(), key=lambda s: s.id):
                 step = subtask.steps[0]
@@ -223,17 +239,20 @@ def _oracle_label(demo: Demonstration, t: int, outline: frozenset[int], family: 
 
 
 def split_samples(demos: Iterable[Demonstration], every: int = VALIDATION_EVERY, relabel: bool = False,
-                  cross_family: bool = False) -> tuple[list[Sample], list[Sample]]:
+                  cross_family: bool = False, oracle_states: bool = False) -> tuple[list[Sample], list[Sample]]:
     """(training, validation) samples, every `every`-th instance held out, so no cloth is in both; with
     `relabel`, the training samples also hold `relabelled_samples`, with `cross_family` the
-    `cross_family_samples` (validation stays the oracle's own steps)."""
+    `cross_family_samples`, both from the oracle's states too with `oracle_states` (validation stays the
+    oracle's own steps)."""
+    if oracle_states and not (relabel or cross_family):
+        raise ValueError("oracle states are relabelled: give --relabel or --cross-family too")
     train, validation = [], []
     for demo in demos:
         if is_validation(demo.instance, every):
             validation.extend(samples_of(demo))
         else:
-            train.extend(samples_of(demo) + (relabelled_samples(demo) if relabel else [])
-                         + (cross_family_samples(demo) if cross_family else []))
+            train.extend(samples_of(demo) + (relabelled_samples(demo, oracle_states) if relabel else [])
+                         + (cross_family_samples(demo, oracle_states) if cross_family else []))
     if not train or not validation:
         raise ValueError(f"{len(train)} training and {len(validation)} validation samples: every {every}th "
                          f"instance is held out, so each family needs at least {every} demonstrations")
