@@ -9,7 +9,7 @@ from benchmark.run.provenance import policy_code
 from policies.base import Policy, PolicyInfo, PolicyLoadError, module_files
 from policies.registry import available, load_policy, packaged_checkpoint, resolve
 from policies.shared.graph import visible_graph, voxel_centres
-from policies.shared.observation import image_input
+from policies.shared.observation import CLOTH_SURFACE_ABOVE_VERTEX_M, image_input, lift_pixel
 
 
 @pytest.mark.parametrize("name", available())
@@ -72,6 +72,26 @@ def test_image_input_is_the_height_above_the_table(observation) -> None:
     half = image_input(observation, 32)
     assert half.heights.shape == half.mask.shape == (32, 32)
     assert half.mask.sum() >= full.mask.sum() / 4
+
+
+def test_a_cloth_pixel_lifts_to_the_seen_surface_or_to_the_vertices_and_a_table_pixel_to_the_table() -> None:
+    from tasks import suite
+
+    env = suite.load("corner/seen", mode="picker")
+    try:
+        observation = env.reset().observation
+        centre = env.keypoint_positions()["centre"]
+    finally:
+        env.close()
+    camera, depth, mask = observation.camera, observation.depth, observation.mask
+    uv = camera.world_to_pixel(centre[None])[0]
+    surface = lift_pixel(uv, depth, mask, camera)
+    vertex = lift_pixel(uv, depth, mask, camera, below_surface_m=CLOTH_SURFACE_ABOVE_VERTEX_M)
+    # The camera sees the flat towel one collision radius above its vertices; lowered, the point is theirs.
+    assert abs(surface[2] - centre[2] - CLOTH_SURFACE_ABOVE_VERTEX_M) < 1e-3
+    assert abs(vertex[2] - centre[2]) < 1e-3 and np.allclose(vertex[:2], surface[:2])
+    table = lift_pixel(np.array([1.0, 1.0]), depth, mask, camera, below_surface_m=CLOTH_SURFACE_ABOVE_VERTEX_M)
+    assert not mask[:4, :4].any() and abs(table[2]) < 1e-3 and np.array_equal(table, lift_pixel(np.array([1.0, 1.0]), depth, mask, camera))
 
 
 def test_visible_graph_of_a_real_point_cloud(observation) -> None:

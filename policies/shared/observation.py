@@ -11,6 +11,8 @@ from typing import Any
 
 import numpy as np
 
+from tasks.scene import ClothMaterial
+
 
 @dataclass(frozen=True)
 class ImageInput:
@@ -42,16 +44,29 @@ def image_input(observation: Any, size: int | None = None) -> ImageInput:
                       _resize(mask.astype(np.float64), size, "max").astype(np.float32))
 
 
+# The camera sees the cloth's collision surface, one collision radius above the vertices (the simulated
+# cloth is a sheet of vertices with that radius); the oracle grasps and puts down at the vertices.
+CLOTH_SURFACE_ABOVE_VERTEX_M = ClothMaterial().radius_m
+
+
 def lift_pixel(uv: np.ndarray, depth: np.ndarray, mask: np.ndarray, camera: Any,
-               window_px: int = 2) -> np.ndarray:
+               window_px: int = 2, below_surface_m: float = 0.0) -> np.ndarray:
     """The world point seen at a (continuous) pixel of the camera image: on the highest cloth within
-    `window_px` of it (a gripper coming down meets the top layer), or on the table when there is none."""
+    `window_px` of it (a gripper coming down meets the top layer), or on the table when there is none.
+    On cloth, `below_surface_m` lowers the point under the seen surface (never below the table): the
+    learned policies act CLOTH_SURFACE_ABOVE_VERTEX_M below it, at the height of the vertices, as the
+    oracle does (at the surface some corner folds and sleeve folds ended a centimetre or more from the
+    oracle's: docs/learned_policies.md, "At the vertices' height"). The probes keep the seen surface."""
     col, row = int(np.clip(np.rint(uv[0]), 0, camera.width - 1)), int(np.clip(np.rint(uv[1]), 0, camera.height_px - 1))
     rows = slice(max(row - window_px, 0), row + window_px + 1)
     cols = slice(max(col - window_px, 0), col + window_px + 1)
     near = np.where(mask[rows, cols], depth[rows, cols], np.inf)
-    distance = float(near.min()) if np.isfinite(near).any() else float(depth[row, col])
-    return camera.pixel_to_world(np.asarray(uv, dtype=np.float64), distance)
+    on_cloth = bool(np.isfinite(near).any())
+    distance = float(near.min()) if on_cloth else float(depth[row, col])
+    point = camera.pixel_to_world(np.asarray(uv, dtype=np.float64), distance)
+    if on_cloth and below_surface_m:
+        point[2] = max(point[2] - below_surface_m, 0.0)
+    return point
 
 
 def as_tensor(array: np.ndarray, device: str = "cpu"):

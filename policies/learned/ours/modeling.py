@@ -31,7 +31,7 @@ from policies.base import PolicyLoadError, PolicyOutput
 from policies.learned.ours.configuration import CHECKPOINT_FORMAT, OursConfig
 from policies.shared.blocks import Encoder, PointHead, RelativePointHead, TextReader, choose_points, fourier_features
 from policies.shared.graph import visible_graph
-from policies.shared.observation import image_input, lift_pixel
+from policies.shared.observation import CLOTH_SURFACE_ABOVE_VERTEX_M, image_input, lift_pixel
 from tasks.camera import CameraInfo
 from tasks.primitive import PickPlace, TwoHanded
 from tasks.scene import MAX_ACTION_HEIGHT_M, WORKSPACE_HALF_M
@@ -239,7 +239,10 @@ class Runtime:
         to_camera = camera.width / self.config.image_size
         pick_px, place_px = pick_px.double().numpy() * to_camera, place_px.double().numpy() * to_camera
         depth, mask = np.asarray(observation.depth), np.asarray(observation.mask, dtype=bool)
-        lift = lambda uv: _in_workspace(lift_pixel(uv, depth, mask, camera))   # noqa: E731
+
+        def lift(uv: np.ndarray) -> np.ndarray:   # at the vertices' height, as the oracle acts
+            return _in_workspace(lift_pixel(uv, depth, mask, camera, below_surface_m=CLOTH_SURFACE_ABOVE_VERTEX_M))
+
         return Prediction(pick_px, place_px, np.stack([lift(uv) for uv in pick_px]),
                           np.stack([lift(uv) for uv in place_px]),
                           float(torch.sigmoid(out["two_handed"][0])), float(torch.sigmoid(classifiers["completes"][0])),
