@@ -565,6 +565,19 @@ def test_a_loaded_checkpoint_acts_as_it_did_when_saved(checkpoint: Path) -> None
     assert np.array_equal(first.action.pick if hasattr(first.action, "pick") else first.action.first.pick,
                           second.action.pick if hasattr(second.action, "pick") else second.action.first.pick)
     assert 0.0 <= first.done <= 1.0
+    # With vertex_height the same pixels are acted on one collision radius lower where they see cloth.
+    from policies.shared.observation import CLOTH_SURFACE_ABOVE_VERTEX_M
+
+    surface = load_policy("ours-nograph", str(checkpoint))._runtime.predict(observation)
+    lowered = load_policy("ours-nograph", str(checkpoint), {"vertex_height": "true"})._runtime.predict(observation)
+    assert np.array_equal(surface.pick_px, lowered.pick_px) and np.array_equal(surface.place_px, lowered.place_px)
+    camera = observation.camera
+    for px, high, low in ((surface.pick_px[0], surface.pick[0], lowered.pick[0]),
+                          (surface.place_px[0], surface.place[0], lowered.place[0])):
+        col, row = np.clip(np.rint(px).astype(int), 0, camera.width - 1)
+        on_cloth = observation.mask[max(row - 2, 0):row + 3, max(col - 2, 0):col + 3].any()
+        drop = CLOTH_SURFACE_ABOVE_VERTEX_M if on_cloth else 0.0
+        assert np.allclose(low, high - [0.0, 0.0, min(drop, high[2])])
 
 
 def test_bench_predict_on_a_rendered_depth_png(checkpoint: Path, tmp_path: Path, capsys) -> None:

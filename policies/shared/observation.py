@@ -53,10 +53,9 @@ def lift_pixel(uv: np.ndarray, depth: np.ndarray, mask: np.ndarray, camera: Any,
                window_px: int = 2, below_surface_m: float = 0.0) -> np.ndarray:
     """The world point seen at a (continuous) pixel of the camera image: on the highest cloth within
     `window_px` of it (a gripper coming down meets the top layer), or on the table when there is none.
-    On cloth, `below_surface_m` lowers the point under the seen surface (never below the table): the
-    learned policies act CLOTH_SURFACE_ABOVE_VERTEX_M below it, at the height of the vertices, as the
-    oracle does (at the surface some corner folds and sleeve folds ended a centimetre or more from the
-    oracle's: docs/learned_policies.md, "At the vertices' height"). The probes keep the seen surface."""
+    On cloth, `below_surface_m` lowers the point under the seen surface (never below the table): a
+    learned policy with `vertex_height` acts CLOTH_SURFACE_ABOVE_VERTEX_M below it, at the height of the
+    vertices, as the oracle does (docs/learned_policies.md, "At the vertices' height")."""
     col, row = int(np.clip(np.rint(uv[0]), 0, camera.width - 1)), int(np.clip(np.rint(uv[1]), 0, camera.height_px - 1))
     rows = slice(max(row - window_px, 0), row + window_px + 1)
     cols = slice(max(col - window_px, 0), col + window_px + 1)

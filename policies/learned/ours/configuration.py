@@ -94,12 +94,17 @@ class OursPolicy(Policy):
     shared_modules = ("policies.shared.graph", "policies.shared.observation", "policies.shared.text",
                       "policies.shared.blocks", "policies.shared.edge_gnn")
 
-    def __init__(self, pick_offset: bool = True, threads: int = 1, clip_weights: str = ""):
+    def __init__(self, pick_offset: bool = True, threads: int = 1, clip_weights: str = "",
+                 vertex_height: bool = False):
         """`pick_offset`: add each candidate's regressed offset (False: the paper's argmax node or patch);
-        `threads`: torch threads per process; `clip_weights`: a local CLIP RN50 file for a `clip` checkpoint."""
+        `threads`: torch threads per process; `clip_weights`: a local CLIP RN50 file for a `clip` checkpoint;
+        `vertex_height`: act one collision radius below the seen cloth surface, at the height of the
+        vertices where the oracle acts (default: on the seen surface; docs/learned_policies.md, "At the
+        vertices' height")."""
         if threads < 1:
             raise ValueError(f"threads must be >= 1, got {threads}")
         self.pick_offset, self.threads, self.clip_weights = pick_offset, threads, clip_weights
+        self.vertex_height = vertex_height
         self._runtime = None
 
     @classmethod
@@ -128,7 +133,7 @@ class OursPolicy(Policy):
     def act(self, observation, env=None) -> PolicyOutput:
         if self._runtime is None:
             raise PolicyLoadError(f"policy {self.name!r} has no network: build it with from_checkpoint(path)")
-        return self._runtime.act(observation, pick_offset=self.pick_offset)
+        return self._runtime.act(observation, pick_offset=self.pick_offset, vertex_height=self.vertex_height)
 
     def info(self) -> PolicyInfo:
         if self._runtime is None:

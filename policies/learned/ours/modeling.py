@@ -227,7 +227,7 @@ class Runtime:
             batch["node_valid"] = torch.from_numpy(graph.valid)[None]
         return batch
 
-    def predict(self, observation, pick_offset: bool = True) -> Prediction:
+    def predict(self, observation, pick_offset: bool = True, vertex_height: bool = False) -> Prediction:
         torch.set_num_threads(self.threads)
         with torch.inference_mode():
             batch = self.inputs(observation)
@@ -240,16 +240,18 @@ class Runtime:
         pick_px, place_px = pick_px.double().numpy() * to_camera, place_px.double().numpy() * to_camera
         depth, mask = np.asarray(observation.depth), np.asarray(observation.mask, dtype=bool)
 
-        def lift(uv: np.ndarray) -> np.ndarray:   # at the vertices' height, as the oracle acts
-            return _in_workspace(lift_pixel(uv, depth, mask, camera, below_surface_m=CLOTH_SURFACE_ABOVE_VERTEX_M))
+        below_surface_m = CLOTH_SURFACE_ABOVE_VERTEX_M if vertex_height else 0.0
+
+        def lift(uv: np.ndarray) -> np.ndarray:
+            return _in_workspace(lift_pixel(uv, depth, mask, camera, below_surface_m=below_surface_m))
 
         return Prediction(pick_px, place_px, np.stack([lift(uv) for uv in pick_px]),
                           np.stack([lift(uv) for uv in place_px]),
                           float(torch.sigmoid(out["two_handed"][0])), float(torch.sigmoid(classifiers["completes"][0])),
                           float(torch.sigmoid(classifiers["success"][0])))
 
-    def act(self, observation, pick_offset: bool = True) -> PolicyOutput:
-        p = self.predict(observation, pick_offset)
+    def act(self, observation, pick_offset: bool = True, vertex_height: bool = False) -> PolicyOutput:
+        p = self.predict(observation, pick_offset, vertex_height)
         hands = [PickPlace(p.pick[h], p.place[h]) for h in range(2)]
         action = TwoHanded(*hands) if p.two_handed > 0.5 else hands[0]
         return PolicyOutput(action, done=p.completes)
