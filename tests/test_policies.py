@@ -90,8 +90,10 @@ def test_a_cloth_pixel_lifts_to_the_seen_surface_or_to_the_vertices_and_a_table_
     # The camera sees the flat towel one collision radius above its vertices; lowered, the point is theirs.
     assert abs(surface[2] - centre[2] - CLOTH_SURFACE_ABOVE_VERTEX_M) < 1e-3
     assert abs(vertex[2] - centre[2]) < 1e-3 and np.allclose(vertex[:2], surface[:2])
-    table = lift_pixel(np.array([1.0, 1.0]), depth, mask, camera, below_surface_m=CLOTH_SURFACE_ABOVE_VERTEX_M)
-    assert not mask[:4, :4].any() and abs(table[2]) < 1e-3 and np.array_equal(table, lift_pixel(np.array([1.0, 1.0]), depth, mask, camera))
+    corner = np.array([1.0, 1.0])
+    table = lift_pixel(corner, depth, mask, camera, below_surface_m=CLOTH_SURFACE_ABOVE_VERTEX_M)
+    assert not mask[:4, :4].any() and abs(table[2]) < 1e-3
+    assert np.array_equal(table, lift_pixel(corner, depth, mask, camera))
 
 
 def test_visible_graph_of_a_real_point_cloud(observation) -> None:

@@ -296,7 +296,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                pick_reads_text: bool = False, place_reads_text: bool = False,
                precision: str = "auto", init: str | None = None, train_blocks: int | None = None,
                relabel: bool = False, cross_family: bool = False, oracle_states: bool = False,
-               reworded: float = 0.0, particles: bool = False, landmark_offsets: float = 0.0, quiet: bool = False, command: str = "") -> dict[str, Any]:
+               reworded: float = 0.0, particles: bool = False, landmark_offsets: float = 0.0, quiet: bool = False,
+               command: str = "") -> dict[str, Any]:
     """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png).
 
     `init`: start from this checkpoint's weights (the same configuration, but for the kind of place head

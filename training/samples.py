@@ -145,7 +145,7 @@ def relabelled_samples(demo: Demonstration, oracle_states: bool = False) -> list
     demonstration's particles, read with one seen phrasing of S' (drawn by a generator seeded by the
     instance and step). Only seen sub-tasks and seen phrasings, so no evaluated split leaks in; there is no
     observation after a relabelled step, so the success classifier never sees one. `oracle_states`: the
-    states before the oracle's steps too (relabelled_states)."""
+    states before the oracle's unseen sub-tasks too (relabelled_states)."""
     from tasks.families import get_family
 
     family = get_family(demo.family)

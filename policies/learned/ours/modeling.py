@@ -239,7 +239,6 @@ class Runtime:
         to_camera = camera.width / self.config.image_size
         pick_px, place_px = pick_px.double().numpy() * to_camera, place_px.double().numpy() * to_camera
         depth, mask = np.asarray(observation.depth), np.asarray(observation.mask, dtype=bool)
-
         below_surface_m = CLOTH_SURFACE_ABOVE_VERTEX_M if vertex_height else 0.0
 
         def lift(uv: np.ndarray) -> np.ndarray:
