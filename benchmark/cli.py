@@ -191,8 +191,12 @@ def _parser() -> argparse.ArgumentParser:
                          help="also label each state with the first folds of the other families folding the same "
                               "cloth, where their corners have not moved (a corner-fold state with a seen "
                               "triangle's first fold; training.samples.cross_family_samples)")
+    trainer.add_argument("--midway", action="store_true",
+                         help="also label each state midway through a sub-task with the family's other seen first "
+                              "folds whose corners have not moved (after the triangle's first diagonal, the "
+                              "other free corners' diagonals; training.samples.midway_samples)")
     trainer.add_argument("--oracle-states", action="store_true",
-                         help="with --relabel or --cross-family: label the states before the oracle's unseen "
+                         help="with --relabel, --cross-family or --midway: label the states before the oracle's unseen "
                               "sub-tasks too (the flat T-shirt, before the oracle folds its left sleeve, with the "
                               "right sleeve; training.samples.relabelled_states)")
     trainer.add_argument("--reworded", type=float, default=0.0, metavar="FRACTION",
@@ -472,6 +476,7 @@ def _train(args: argparse.Namespace, command: str) -> int:
                                 place_reads_text=args.place_reads_text, precision=args.precision,
                                 init=args.init, train_blocks=args.train_blocks, relabel=args.relabel,
                                 cross_family=args.cross_family, oracle_states=args.oracle_states,
+                                midway=args.midway,
                                 reworded=args.reworded, particles=args.particles,
                                 landmark_offsets=args.landmark_offsets, quiet=args.quiet,
                                 command=command)

@@ -188,7 +188,7 @@ def test_oracle_states_add_the_states_before_the_oracle_s_unseen_subtasks(demos:
     assert added
     assert not any(s.step not in d.policy_steps() for d in read_demonstrations(demo_path(demos, "half"))
                    for s in relabelled_samples(d, oracle_states=True))
-    with pytest.raises(ValueError, match="--relabel or --cross-family"):
+    with pytest.raises(ValueError, match="--relabel, --cross-family or --midway"):
         split_samples(read_demonstrations(demo_path(demos, "half")), every=3, oracle_states=True)
 
 
@@ -228,6 +228,51 @@ def test_cross_family_samples_are_the_other_towel_family_s_first_folds_of_unmove
     assert not any(cross_family_samples(d) for d in read_demonstrations(demo_path(demos, "half")))
     train, validation = split_samples(read_demonstrations(demo_path(demos, "corner")), every=3, cross_family=True)
     assert any(s.subtask_family for s in train) and not any(s.subtask_family for s in validation)
+
+
+@pytest.fixture(scope="session")
+def triangle_demos(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("triangle_demos")
+    collect(out, 2, ("triangle",), mode="picker", workers=2, quiet=True)
+    return out
+
+
+def test_midway_samples_label_the_state_after_a_first_diagonal_with_both_free_corners(
+        triangle_demos: Path, demos: Path) -> None:
+    from tasks.families import get_family
+    from tasks.instructions import instructions_for
+    from tasks.names import OPPOSITE_CORNER
+    from training.samples import UNMOVED_M, midway_samples, samples_of
+
+    triangle = get_family("triangle")
+    for demo in read_demonstrations(demo_path(triangle_demos, "triangle")):
+        own = {s.step: s for s in samples_of(demo)}
+        first, second = own[demo.policy_steps()[0]], own[demo.policy_steps()[1]]
+        folded = triangle.subtasks[first.subtask].steps[0][0].pick
+        extra = midway_samples(demo)
+        assert [s.instruction for s in extra] == [s.instruction for s in midway_samples(demo)]
+        # Only the state before the second diagonal, labelled with both corners still free, each named first
+        # by a seen triangle (the unseen pair's words never appear).
+        assert {s.step for s in extra} == {second.step}
+        free = set(OPPOSITE_CORNER) - {folded, OPPOSITE_CORNER[folded]}
+        assert {triangle.subtasks[s.subtask].steps[0][0].pick for s in extra} == free
+        for sample in extra:
+            subtask = triangle.subtasks[sample.subtask]
+            assert subtask.role == "seen" and sample.subtask != first.subtask and sample.subtask_family is None
+            assert sample.relabelled and not sample.completes and sample.after_depth is None
+            assert sample.instruction in {i.text for i in instructions_for("triangle", sample.subtask, "seen")}
+            assert np.array_equal(sample.depth, second.depth)
+            corner = subtask.steps[0][0].pick
+            assert sample.grasped_vertex[0] == demo.keypoints[corner]
+            for name in (corner, OPPOSITE_CORNER[corner]):
+                index = demo.keypoints[name]
+                assert np.linalg.norm(demo.particles[sample.step][index] - demo.particles[0][index]) <= UNMOVED_M
+    # One-step sub-tasks have no midway states.
+    assert not any(midway_samples(d) for d in read_demonstrations(demo_path(demos, "corner")))
+    train, validation = split_samples(read_demonstrations(demo_path(triangle_demos, "triangle")), every=2,
+                                      midway=True)
+    plain, _ = split_samples(read_demonstrations(demo_path(triangle_demos, "triangle")), every=2)
+    assert len(train) == len(plain) + 2 and len(validation) == 2
 
 
 def test_graspable_landmarks_are_the_seen_picks_and_each_pick_is_one_of_the_visible(demos: Path) -> None:

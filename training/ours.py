@@ -295,7 +295,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                rotation: str = "pose-range", hand_order: str = "oracle", place_given_pick: bool = False,
                pick_reads_text: bool = False, place_reads_text: bool = False,
                precision: str = "auto", init: str | None = None, train_blocks: int | None = None,
-               relabel: bool = False, cross_family: bool = False, oracle_states: bool = False,
+               relabel: bool = False, cross_family: bool = False, oracle_states: bool = False, midway: bool = False,
                reworded: float = 0.0, particles: bool = False, landmark_offsets: float = 0.0, quiet: bool = False,
                command: str = "") -> dict[str, Any]:
     """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png).
@@ -307,7 +307,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     the trained part only. `relabel`: train on training.samples.relabelled_samples too (other seen
     sub-tasks' oracle actions from the same states);
     `cross_family`: training.samples.cross_family_samples too (the other towel family's first folds).
-    `oracle_states`: both also label the states before the oracle's unseen sub-tasks (relabelled_states).
+    `midway`: training.samples.midway_samples too (the family's other first folds midway through a sub-task).
+    `oracle_states`: all also label the states before the oracle's unseen sub-tasks (relabelled_states).
     `reworded`: the fraction of paraphrased views whose instruction is reworded (training.rewording);
     `particles`: that rewording also gives verbs particles ("fold up") and ends on "and press it down".
     `landmark_offsets`: the weight of the pick offsets' landmark loss (0: off; see action_loss)."""
@@ -342,7 +343,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     demonstrations = [d for path in files for d in read_demonstrations(path, demos)]
     per_family = {f: sum(d.family == f for d in demonstrations) for f in dict.fromkeys(d.family for d in demonstrations)}
     train_samples, validation_samples = split_samples(demonstrations, holdout_every, relabel, cross_family,
-                                                        oracle_states)
+                                                        oracle_states, midway)
     del demonstrations
     gnn = start = None
     if init is not None:
@@ -378,7 +379,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 **({} if init is None else {"init": file_sha256(init), "train_blocks": train_blocks}),
                 **({"relabel": True} if relabel else {}),
                 **({"cross_family": True} if cross_family else {}), **({"reworded": reworded} if reworded else {}),
-                **({"oracle_states": True} if oracle_states else {}), **({"particles": True} if particles else {}),
+                **({"oracle_states": True} if oracle_states else {}), **({"midway": True} if midway else {}),
+                **({"particles": True} if particles else {}),
                 **({"landmark_offsets": landmark_offsets} if landmark_offsets else {})}
 
     if config.place_given_pick:
@@ -423,7 +425,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 "relabelled_samples": len(train_samples) - len(observed),
                 "validation_samples": len(validation_samples), "variants": variants, "paraphrase": paraphrase, "rotation": rotation,
                 "hand_order": hand_order, **({"cross_family": True} if cross_family else {}),
-                **({"oracle_states": True} if oracle_states else {}),
+                **({"oracle_states": True} if oracle_states else {}), **({"midway": True} if midway else {}),
                 **({"reworded": reworded} if reworded else {}),
                 **({"particles": True} if particles else {}),
                 **({"landmark_offsets": landmark_offsets} if landmark_offsets else {}), "loop": asdict(loop),

@@ -185,26 +185,58 @@ def cross_family_samples(demo: Demonstration, oracle_states: bool = False) -> li
 
     cloth_kind = get_family(demo.family).cloth_kind
     outline = _outline(demo)
-    start = demo.particles[0]
-    out = []
+    out: list[Sample] = []
     for other_family in FAMILY_IDS:
-        family = get_family(other_family)
-        if other_family == demo.family or family.cloth_kind != cloth_kind:
-            continue
-        for t in relabelled_states(demo, oracle_states):
-            actions = set()
-            for subtask in sorted(family.subtasks.values(), key=lambda s: s.id):
-                step = subtask.steps[0]
-                if subtask.role != "seen" or step in actions:
-                    continue
-                names = {n for move in step for n in (move.pick, move.target)}
-                moved = max(np.linalg.norm(demo.particles[t][demo.keypoints[n]] - start[demo.keypoints[n]]) for n in names)
-                picks = demo.particles[t][[demo.keypoints[move.pick] for move in step]].astype(np.float64)
-                if moved > UNMOVED_M or not on_top(demo, t, picks).all():
-                    continue
-                actions.add(step)
-                out.append(_oracle_label(demo, t, outline, other_family, subtask, 0, len(out)))
+        if other_family != demo.family and get_family(other_family).cloth_kind == cloth_kind:
+            for t in relabelled_states(demo, oracle_states):
+                _label_unmoved_first_folds(demo, t, other_family, set(), outline, out)
     return out
+
+
+def midway_samples(demo: Demonstration, oracle_states: bool = False) -> list[Sample]:
+    """The states midway through a sub-task (before its second step or later) labelled with the first fold of
+    the family's other seen sub-tasks not yet begun, where that fold's keypoints have not moved: after the
+    triangle's first diagonal, top right onto bottom left, the bottom-right corner and the top-left corner
+    still lie where they lay, so the state is also the one before "fold the bottom right corner to the top
+    left corner, then ..." (a seen triangle). Without these, every label after a given first fold is the one
+    seen second fold that shares it, and the network answers from the image: after an exact first fold the
+    shipped `ours` took that corner in 38 of 50 unseen-task episodes whichever corner the words named
+    (docs/learned_policies.md). With them the same state shows two corners, each with the words that name it
+    first; the rule the seen labels then share is "the first corner named that has not been folded". Only
+    seen sub-tasks, seen phrasings and the oracle's rule, as cross_family_samples (the states before a
+    sub-task's first step are relabelled_samples' already); `oracle_states` as there."""
+    from tasks.families import get_family
+
+    family = get_family(demo.family)
+    outline = _outline(demo)
+    out: list[Sample] = []
+    for t in relabelled_states(demo, oracle_states):
+        current = family.subtasks[demo.subtask[t]]
+        if current.id in demo.subtask[:t]:   # a later step of the current sub-task
+            _label_unmoved_first_folds(demo, t, demo.family, set(demo.subtask[:t + 1]), outline, out)
+    return out
+
+
+def _label_unmoved_first_folds(demo: Demonstration, t: int, family_id: str, begun: set[str],
+                               outline: frozenset[int], out: list[Sample]) -> None:
+    """Appends to `out` the state before step `t` labelled with the first fold of each seen sub-task of
+    `family_id` not in `begun` whose keypoints lie within UNMOVED_M of where they lay before the first
+    fold and whose picks are on the top surface (one sample per distinct fold)."""
+    from tasks.families import get_family
+
+    start = demo.particles[0]
+    actions = set()
+    for subtask in sorted(get_family(family_id).subtasks.values(), key=lambda s: s.id):
+        step = subtask.steps[0]
+        if subtask.role != "seen" or subtask.id in begun or step in actions:
+            continue
+        names = {n for move in step for n in (move.pick, move.target)}
+        moved = max(np.linalg.norm(demo.particles[t][demo.keypoints[n]] - start[demo.keypoints[n]]) for n in names)
+        picks = demo.particles[t][[demo.keypoints[move.pick] for move in step]].astype(np.float64)
+        if moved > UNMOVED_M or not on_top(demo, t, picks).all():
+            continue
+        actions.add(step)
+        out.append(_oracle_label(demo, t, outline, family_id, subtask, 0, len(out)))
 
 
 def _outline(demo: Demonstration) -> frozenset[int]:
@@ -239,20 +271,22 @@ def _oracle_label(demo: Demonstration, t: int, outline: frozenset[int], family: 
 
 
 def split_samples(demos: Iterable[Demonstration], every: int = VALIDATION_EVERY, relabel: bool = False,
-                  cross_family: bool = False, oracle_states: bool = False) -> tuple[list[Sample], list[Sample]]:
+                  cross_family: bool = False, oracle_states: bool = False,
+                  midway: bool = False) -> tuple[list[Sample], list[Sample]]:
     """(training, validation) samples, every `every`-th instance held out, so no cloth is in both; with
     `relabel`, the training samples also hold `relabelled_samples`, with `cross_family` the
-    `cross_family_samples`, both from the oracle's states too with `oracle_states` (validation stays the
-    oracle's own steps)."""
-    if oracle_states and not (relabel or cross_family):
-        raise ValueError("oracle states are relabelled: give --relabel or --cross-family too")
+    `cross_family_samples`, with `midway` the `midway_samples`, all from the oracle's states too with
+    `oracle_states` (validation stays the oracle's own steps)."""
+    if oracle_states and not (relabel or cross_family or midway):
+        raise ValueError("oracle states are relabelled: give --relabel, --cross-family or --midway too")
     train, validation = [], []
     for demo in demos:
         if is_validation(demo.instance, every):
             validation.extend(samples_of(demo))
         else:
             train.extend(samples_of(demo) + (relabelled_samples(demo, oracle_states) if relabel else [])
-                         + (cross_family_samples(demo, oracle_states) if cross_family else []))
+                         + (cross_family_samples(demo, oracle_states) if cross_family else [])
+                         + (midway_samples(demo, oracle_states) if midway else []))
     if not train or not validation:
         raise ValueError(f"{len(train)} training and {len(validation)} validation samples: every {every}th "
                          f"instance is held out, so each family needs at least {every} demonstrations")
