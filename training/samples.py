@@ -199,20 +199,16 @@ def midway_samples(demo: Demonstration, oracle_states: bool = False) -> list[Sam
     triangle's first diagonal, top right onto bottom left, the bottom-right corner and the top-left corner
     still lie where they lay, so the state is also the one before "fold the bottom right corner to the top
     left corner, then ..." (a seen triangle). Without these, every label after a given first fold is the one
-    seen second fold that shares it, and the network answers from the image: after an exact first fold the
-    shipped `ours` took that corner in 38 of 50 unseen-task episodes whichever corner the words named
-    (docs/learned_policies.md). With them the same state shows two corners, each with the words that name it
+    seen second fold that shares it, and the network answers from the image: after an exact first fold
+    (`vertex_height`) the shipped `ours` took that corner, not the named one, in 38 of 50 unseen-task
+    episodes (docs/learned_policies.md). With them the same state shows two corners, each with the words that name it
     first; the rule the seen labels then share is "the first corner named that has not been folded". Only
     seen sub-tasks, seen phrasings and the oracle's rule, as cross_family_samples (the states before a
     sub-task's first step are relabelled_samples' already); `oracle_states` as there."""
-    from tasks.families import get_family
-
-    family = get_family(demo.family)
     outline = _outline(demo)
     out: list[Sample] = []
     for t in relabelled_states(demo, oracle_states):
-        current = family.subtasks[demo.subtask[t]]
-        if current.id in demo.subtask[:t]:   # a later step of the current sub-task
+        if demo.subtask[t] in demo.subtask[:t]:   # a later step of the current sub-task
             _label_unmoved_first_folds(demo, t, demo.family, set(demo.subtask[:t + 1]), outline, out)
     return out
 
