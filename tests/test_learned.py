@@ -416,6 +416,47 @@ def test_a_text_reader_starts_as_nothing_and_reads_only_the_kept_words(option: s
     assert OursConfig.from_dict({k: v for k, v in TINY.to_dict().items() if k != option}).to_dict()[option] is False
 
 
+def test_a_pick_that_sees_patches_takes_the_patch_under_each_node_and_starts_afresh() -> None:
+    from dataclasses import replace
+
+    from policies.learned.ours.modeling import build_model, patch_at
+    from policies.shared.edge_gnn import EdgeGNN
+    from training.ours import SWITCHABLE_HEADS
+
+    graph = OursConfig(dim=32, depth=1, heads=2, nodes=3, gnn_width=8)
+    tokens = torch.randn(2, 14 * 14, 32)
+    # At a patch's centre pixel its own token, halfway between two centres their mean, past the edge the edge's.
+    uv = torch.tensor([[[7.5, 7.5], [23.5, 7.5], [15.5, 7.5], [0.0, 0.0]]]).expand(2, -1, -1)
+    sampled = patch_at(tokens, uv, graph)
+    assert torch.allclose(sampled[:, 0], tokens[:, 0], atol=1e-6) and torch.allclose(sampled[:, 1], tokens[:, 1], atol=1e-6)
+    assert torch.allclose(sampled[:, 2], (tokens[:, 0] + tokens[:, 1]) / 2, atol=1e-6)
+    assert torch.allclose(sampled[:, 3], tokens[:, 0], atol=1e-6)
+
+    torch.manual_seed(0)
+    gnn = EdgeGNN(hidden=8, layers=1)
+    plain = OursModel(graph, gnn).eval()
+    seeing = build_model({"config": graph.to_dict(), "state_dict": plain.state_dict(), "gnn_config": gnn.config},
+                         config=replace(graph, pick_sees_patches=True), fresh=SWITCHABLE_HEADS["pick_sees_patches"]).eval()
+    assert not torch.equal(seeing.pick_head.logits.weight, plain.pick_head.logits.weight)   # learned anew
+    assert torch.equal(seeing.encoder.blocks[0].mlp[0].weight, plain.encoder.blocks[0].mlp[0].weight)
+    # After the encoder (decoded from its last block): a change to patch (0, 0) moves the pick of the node
+    # on it, not of nodes two patches away; without the option it moves no pick.
+    node_uv = torch.tensor([[[7.5, 7.5], [39.5, 7.5], [7.5, 39.5]]])
+    text_end, image_end = 1 + graph.text_tokens, 2 + graph.text_tokens + 14 * 14
+    sequence = torch.randn(1, image_end + 1 + 3, 32)
+    padding = torch.zeros(1, sequence.shape[1], dtype=torch.bool)
+    changed = sequence.clone()
+    changed[0, text_end + 1] += 1.0
+    with torch.inference_mode():
+        for model, moves in ((seeing, [True, False, False]), (plain, [False, False, False])):
+            args = (node_uv, torch.ones(1, 3, dtype=torch.bool))
+            before = model.decode(sequence, padding, *args, first_block=1)["pick_logits"]
+            after = model.decode(changed, padding, *args, first_block=1)["pick_logits"]
+            assert [not torch.equal(before[0, :, k], after[0, :, k]) for k in range(3)] == moves   # (B, hands, nodes)
+    with pytest.raises(ValueError, match="ours-nograph's pick candidates are the patches already"):
+        replace(TINY, pick_sees_patches=True)
+
+
 def _train(demos: Path, out: Path, epochs: int = 1) -> dict:
     """A tiny training with the place told its pick (the packaged checkpoints, in tests/test_golden.py, cover
     the place without it)."""
@@ -577,6 +618,8 @@ def test_a_fine_tuning_refuses_what_it_cannot_start_from(demos: Path, checkpoint
     assert "--train-blocks must be between 0 (the heads alone) and the encoder's depth 4, got 5" in capsys.readouterr().err
     assert main([*base, "--policy", "ours", "--init", str(checkpoint), "--gnn", str(checkpoint)]) == 2
     assert "--init brings its checkpoint's edge GNN: leave out --gnn" in capsys.readouterr().err
+    assert main([*base, "--policy", "ours-nograph", "--pick-sees-patches"]) == 2
+    assert "(bench train --pick-sees-patches) gives graph nodes their patch: it is for ours" in capsys.readouterr().err
     assert main([*base, "--policy", "ours-nograph", "--init", str(tmp_path / "missing.pt")]) == 2
     assert "missing.pt not found" in capsys.readouterr().err
 

@@ -293,16 +293,16 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                batch_size: int = 32, lr: float = 3e-4, seed: int = 0,
                threads: int = 2, demos: int | None = None, holdout_every: int = 10, paraphrase: bool = True,
                rotation: str = "pose-range", hand_order: str = "oracle", place_given_pick: bool = False,
-               pick_reads_text: bool = False, place_reads_text: bool = False,
+               pick_reads_text: bool = False, place_reads_text: bool = False, pick_sees_patches: bool = False,
                precision: str = "auto", init: str | None = None, train_blocks: int | None = None,
                relabel: bool = False, cross_family: bool = False, oracle_states: bool = False, midway: bool = False,
                reworded: float = 0.0, particles: bool = False, landmark_offsets: float = 0.0, quiet: bool = False,
                command: str = "") -> dict[str, Any]:
     """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png).
 
-    `init`: start from this checkpoint's weights (the same configuration, but for the kind of place head
-    and the text readers, `pick_reads_text` and `place_reads_text`, which then start afresh; its frozen edge
-    GNN too) instead of a fresh network. `train_blocks` (with `init`): train only the last N encoder blocks
+    `init`: start from this checkpoint's weights (the same configuration, but for the kind of place head,
+    the text readers, `pick_reads_text` and `place_reads_text`, and `pick_sees_patches`: SWITCHABLE_HEADS,
+    whose modules then start afresh; its frozen edge GNN too) instead of a fresh network. `train_blocks` (with `init`): train only the last N encoder blocks
     (0: none) and the heads; the frozen part's output is computed once per training row, so an epoch costs
     the trained part only. `relabel`: train on training.samples.relabelled_samples too (other seen
     sub-tasks' oracle actions from the same states);
@@ -338,7 +338,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     encoder = load_text_encoder(text_encoder, text_weights)
     config = replace(preset(config_name, use_graph), text_encoder=text_encoder, text_width=encoder.width,
                      text_tokens=encoder.max_tokens, place_given_pick=place_given_pick,
-                     pick_reads_text=pick_reads_text, place_reads_text=place_reads_text)
+                     pick_reads_text=pick_reads_text, place_reads_text=place_reads_text,
+                     pick_sees_patches=pick_sees_patches)
     files = dataset_files(data)
     demonstrations = [d for path in files for d in read_demonstrations(path, demos)]
     per_family = {f: sum(d.family == f for d in demonstrations) for f in dict.fromkeys(d.family for d in demonstrations)}
@@ -440,15 +441,17 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     return metadata
 
 
-#: Options of a head that a fine-tuning may switch, each with the module that then starts afresh.
-SWITCHABLE_HEADS = {"place_given_pick": "place_head", "pick_reads_text": "pick_reader",
-                    "place_reads_text": "place_reader"}
+#: Options of a head that a fine-tuning may switch, each with the modules that then start afresh. A pick
+#: that sees patches is learned anew, reader and head too: kept, they would go on answering as they did
+#: (the data that trained them fit them already) and the new input would add nothing.
+SWITCHABLE_HEADS = {"place_given_pick": ("place_head",), "pick_reads_text": ("pick_reader",),
+                    "place_reads_text": ("place_reader",),
+                    "pick_sees_patches": ("pick_patch", "pick_reader", "pick_head")}
 
 
 def _initial_model(path: str, config: OursConfig, train_blocks: int | None) -> OursModel:
     """The network of checkpoint `path` (to fine-tune), checked against the configuration asked for; the
-    kind of place head (`place_given_pick`) and the text readers (`pick_reads_text`, `place_reads_text`) may
-    differ, and a head so switched starts afresh."""
+    options of SWITCHABLE_HEADS may differ, and the modules of an option so switched start afresh."""
     from policies.learned.ours.modeling import build_model, read_checkpoint
 
     payload = read_checkpoint(path)
@@ -459,12 +462,14 @@ def _initial_model(path: str, config: OursConfig, train_blocks: int | None) -> O
     if train_blocks is not None and not 0 <= train_blocks <= config.depth:
         raise ValueError(f"--train-blocks must be between 0 (the heads alone) and the encoder's depth {config.depth}, "
                          f"got {train_blocks}")
-    fresh = tuple(module for option, module in SWITCHABLE_HEADS.items() if bool(theirs.get(option)) != ours[option])
+    fresh = tuple(dict.fromkeys(module for option, modules in SWITCHABLE_HEADS.items()
+                                if bool(theirs.get(option)) != ours[option] for module in modules))
     return build_model(payload, path, config, fresh)
 
 
 #: What a fine-tuning with frozen first blocks trains besides the last blocks: the final norm and the action heads.
-FINE_TUNED_HEADS = ("encoder.norm.", "pick_reader.", "pick_head.", "place_reader.", "place_head.", "two_handed.")
+FINE_TUNED_HEADS = ("encoder.norm.", "pick_patch.", "pick_reader.", "pick_head.", "place_reader.", "place_head.",
+                    "two_handed.")
 
 
 def _trained_in_fine_tuning(name: str, frozen_blocks: int) -> bool:

@@ -57,6 +57,18 @@ class OursConfig:
     # The same for the place: every image patch reads the text tokens before the place head scores it
     # (`bench train --place-reads-text`; a reader of its own). Off in a checkpoint without the key.
     place_reads_text: bool = False
+    # `ours` only: every graph node, before it is scored as a pick, also takes the encoder's image patch
+    # token under its pixel (bilinear over the patch grid, through a linear map; `bench train
+    # --pick-sees-patches`). A patch shows the cloth's shape around the node (a corner's orientation),
+    # which the node's own tokens carry less of: `ours-nograph`, picking patches, takes the named corner
+    # of the corner fold's unseen task where the node pick takes its neighbour (docs/learned_policies.md).
+    # Off in a checkpoint without the key.
+    pick_sees_patches: bool = False
+
+    def __post_init__(self) -> None:
+        if self.pick_sees_patches and not self.use_graph:
+            raise ValueError("pick_sees_patches (bench train --pick-sees-patches) gives graph nodes their patch: "
+                             "it is for ours; ours-nograph's pick candidates are the patches already")
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> "OursConfig":

@@ -7,7 +7,8 @@ Tokens, in this order, each set led by a learned head token and tagged with its 
          Fourier features of the node's pixel, so graph and image tokens share one frame (the paper's
          graph tokens have no positions; ours need them to say where a node is to sub-node precision).
 A pre-LN Transformer encoder mixes them. `PointHead`s choose the pick over graph nodes (or patches; with
-`pick_reads_text` the candidates first read the text tokens, `TextReader`) and the place over patches
+`pick_sees_patches` each node first adds the patch token under it; with `pick_reads_text` the candidates
+then read the text tokens, `TextReader`) and the place over patches
 (with `place_reads_text`, read by a reader of their own), each with a regressed offset (with
 `place_given_pick`, the place sees every patch's displacement from its hand's pick: the pick the network
 chose, or in training the oracle's);
@@ -26,6 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from policies.base import PolicyLoadError, PolicyOutput
 from policies.learned.ours.configuration import CHECKPOINT_FORMAT, OursConfig
@@ -62,6 +64,18 @@ def patch_anchors(config: OursConfig) -> torch.Tensor:
     return torch.stack([u.reshape(-1), v.reshape(-1)], dim=-1)
 
 
+def patch_at(patch_tokens: torch.Tensor, uv: torch.Tensor, config: OursConfig) -> torch.Tensor:
+    """(B, K, D) the patch tokens (B, G*G, D, row-major) interpolated bilinearly at pixels `uv` (B, K, 2):
+    at a patch's centre pixel its own token, between centres a blend, beyond the outer centres the edge's."""
+    batch, _, dim = patch_tokens.shape
+    grid_size = config.image_size // config.patch
+    grid = patch_tokens.float().transpose(1, 2).reshape(batch, dim, grid_size, grid_size)
+    # grid_sample's [-1, 1] spans the image's outer edges (align_corners=False): pixel u's centre is u + 0.5.
+    where = ((uv.float() + 0.5) / config.image_size * 2.0 - 1.0)[:, :, None, :]
+    sampled = F.grid_sample(grid, where, mode="bilinear", padding_mode="border", align_corners=False)
+    return sampled[..., 0].transpose(1, 2).to(patch_tokens.dtype)
+
+
 class OursModel(nn.Module):
     def __init__(self, config: OursConfig, gnn: nn.Module | None = None):
         super().__init__()
@@ -81,6 +95,8 @@ class OursModel(nn.Module):
             self.node_positions = nn.Linear(4 * FOURIER_BANDS, dim)
         self.encoder = Encoder(dim, config.depth, config.heads, config.mlp_ratio)
         self.pick_head = PointHead(dim)
+        if config.pick_sees_patches:
+            self.pick_patch = nn.Linear(dim, dim)
         if config.pick_reads_text:
             self.pick_reader = TextReader(dim, config.heads)
         if config.place_reads_text:
@@ -154,6 +170,8 @@ class OursModel(nn.Module):
         else:
             candidates, pick_anchors, pick_valid = patch_tokens, anchors, patch_valid
         text, text_padding = tokens[:, 1:text_end], padding[:, 1:text_end]
+        if self.config.pick_sees_patches:
+            candidates = candidates + self.pick_patch(patch_at(patch_tokens, node_uv, self.config))
         if self.config.pick_reads_text:
             candidates = self.pick_reader(candidates, text, text_padding)
         if self.config.place_reads_text:
