@@ -183,7 +183,8 @@ def _parser() -> argparse.ArgumentParser:
                               "AMX), float32 elsewhere, where emulated bf16 is about 10x slower")
     trainer.add_argument("--init", default=None, metavar="CHECKPOINT",
                          help="fine-tune: start from this checkpoint's network (same configuration but for the "
-                              "kind of place head, the text readers and --pick-sees-patches, which then start afresh; its edge GNN)")
+                              "kind of place head, the text readers and --pick-sees-patches, which then start "
+                              "afresh; its edge GNN)")
     trainer.add_argument("--train-blocks", type=int, default=None, metavar="N",
                          help="with --init: train only the last N encoder blocks (0: none) and the heads (the frozen "
                               "blocks' output is computed once, so an epoch costs the trained part only)")

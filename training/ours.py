@@ -304,8 +304,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     the text readers, `pick_reads_text` and `place_reads_text`, and `pick_sees_patches`: SWITCHABLE_HEADS,
     whose modules then start afresh; its frozen edge GNN too) instead of a fresh network. `train_blocks`
     (with `init`): train only the last N encoder blocks (0: none) and the heads; the frozen part's output is
-    computed once per training row, so an epoch costs the trained part only. `relabel`: train on training.samples.relabelled_samples too (other seen
-    sub-tasks' oracle actions from the same states);
+    computed once per training row, so an epoch costs the trained part only. `relabel`: train on
+    training.samples.relabelled_samples too (other seen sub-tasks' oracle actions from the same states);
     `cross_family`: training.samples.cross_family_samples too (the other towel family's first folds).
     `midway`: training.samples.midway_samples too (the family's other first folds midway through a sub-task).
     `oracle_states`: all also label the states before the oracle's unseen sub-tasks (relabelled_states).

@@ -59,10 +59,10 @@ class OursConfig:
     place_reads_text: bool = False
     # `ours` only: every graph node, before it is scored as a pick, also takes the encoder's image patch
     # token under its pixel (bilinear over the patch grid, through a linear map; `bench train
-    # --pick-sees-patches`). A patch shows the cloth's shape around the node (a corner's orientation),
-    # which the node's own tokens carry less of: `ours-nograph`, picking patches, takes the named corner
-    # of the corner fold's unseen task where the node pick takes its neighbour (docs/learned_policies.md).
-    # Off in a checkpoint without the key.
+    # --pick-sees-patches`). Tried because `ours-nograph`, picking patches, takes the corner fold's unseen
+    # corner where the node pick takes its neighbour; measured worse on the unseen splits, so off in the
+    # shipped checkpoints (docs/learned_policies.md, "Patches under the nodes"). Off in a checkpoint
+    # without the key.
     pick_sees_patches: bool = False
 
     def __post_init__(self) -> None:
