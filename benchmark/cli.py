@@ -178,13 +178,16 @@ def _parser() -> argparse.ArgumentParser:
     trainer.add_argument("--pick-sees-patches", action="store_true",
                          help="ours: every graph node takes the image patch token under it before it is scored "
                               "as a pick (with --init: the pick's reader and head then start afresh)")
+    trainer.add_argument("--active-words", action="store_true",
+                         help="the text readers weigh each word by whether it describes the move due now (a head "
+                              "learned from clause labels: a triangle's first clause, then its second)")
     trainer.add_argument("--precision", default="auto", choices=("auto", "bf16", "float32"),
                          help="auto (default): bf16 autocast where the CPU computes bf16 natively (AVX512-BF16, "
                               "AMX), float32 elsewhere, where emulated bf16 is about 10x slower")
     trainer.add_argument("--init", default=None, metavar="CHECKPOINT",
                          help="fine-tune: start from this checkpoint's network (same configuration but for the "
-                              "kind of place head, the text readers and --pick-sees-patches, which then start "
-                              "afresh; its edge GNN)")
+                              "kind of place head, the text readers, --pick-sees-patches and --active-words, "
+                              "which then start afresh; its edge GNN)")
     trainer.add_argument("--train-blocks", type=int, default=None, metavar="N",
                          help="with --init: train only the last N encoder blocks (0: none) and the heads (the frozen "
                               "blocks' output is computed once, so an epoch costs the trained part only)")
@@ -478,7 +481,7 @@ def _train(args: argparse.Namespace, command: str) -> int:
                                 rotation=args.rotation, hand_order=args.hand_order,
                                 place_given_pick=args.place_given_pick, pick_reads_text=args.pick_reads_text,
                                 place_reads_text=args.place_reads_text, pick_sees_patches=args.pick_sees_patches,
-                                precision=args.precision,
+                                active_words=args.active_words, precision=args.precision,
                                 init=args.init, train_blocks=args.train_blocks, relabel=args.relabel,
                                 cross_family=args.cross_family, oracle_states=args.oracle_states,
                                 midway=args.midway,

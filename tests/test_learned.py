@@ -248,6 +248,7 @@ def test_midway_samples_label_the_state_after_a_first_diagonal_with_both_free_co
     for demo in read_demonstrations(demo_path(triangle_demos, "triangle")):
         own = {s.step: s for s in samples_of(demo)}
         first, second = own[demo.policy_steps()[0]], own[demo.policy_steps()[1]]
+        assert (first.subtask_step, second.subtask_step) == (0, 1)
         folded = triangle.subtasks[first.subtask].steps[0][0].pick
         extra = midway_samples(demo)
         assert [s.instruction for s in extra] == [s.instruction for s in midway_samples(demo)]
@@ -259,7 +260,7 @@ def test_midway_samples_label_the_state_after_a_first_diagonal_with_both_free_co
         for sample in extra:
             subtask = triangle.subtasks[sample.subtask]
             assert subtask.role == "seen" and sample.subtask != first.subtask and sample.subtask_family is None
-            assert sample.relabelled and not sample.completes and sample.after_depth is None
+            assert sample.relabelled and not sample.completes and sample.after_depth is None and sample.subtask_step == 0
             assert sample.instruction in {i.text for i in instructions_for("triangle", sample.subtask, "seen")}
             assert np.array_equal(sample.depth, second.depth)
             corner = subtask.steps[0][0].pick
@@ -414,6 +415,67 @@ def test_a_text_reader_starts_as_nothing_and_reads_only_the_kept_words(option: s
                           fresh=(reader,))
     assert not hasattr(dropped, reader)
     assert OursConfig.from_dict({k: v for k, v in TINY.to_dict().items() if k != option}).to_dict()[option] is False
+
+
+def test_clause_labels_mark_the_words_of_the_step_due() -> None:
+    from policies.shared.text import load_text_encoder
+    from tasks.instructions import instructions_for
+    from training.ours import clause_labels
+    from training.rewording import reword
+
+    encoder = load_text_encoder("minilm")
+    text = "Fold the top left corner to the bottom right corner, then fold the top right corner to the bottom left corner."
+    words = encoder._tokenizer.convert_ids_to_tokens(encoder._tokenizer(text)["input_ids"])
+    first, second = clause_labels(text, 0, 2, encoder), clause_labels(text, 1, 2, encoder)
+    then = words.index("then")
+    assert first[1:then].tolist() == [1.0] * (then - 1) and first[then:len(words) - 1].tolist() == [0.0] * (len(words) - 1 - then)
+    assert np.array_equal(second[1:len(words) - 1], 1.0 - first[1:len(words) - 1])
+    for labels in (first, second):   # the special tokens always count; padding never
+        assert labels[0] == labels[len(words) - 1] == 1.0 and (labels[len(words):] == -1.0).all()
+    single = clause_labels("Fold the corner at the top left to the centre.", 0, 1, encoder)
+    assert set(single.tolist()) == {1.0, -1.0} and (single == 1.0).sum() == encoder.encode("Fold the corner at the top left to the centre.").mask.sum()
+    assert (clause_labels("Fold the towel twice.", 0, 2, encoder) == -1.0).all()   # no "then": unknown
+    # Every seen phrasing of a two-step sub-task, reworded or not, has both clauses labelled.
+    rng = np.random.Generator(np.random.PCG64(3))
+    for phrasing in instructions_for("triangle", "bottom_left__bottom_right", "seen"):
+        for sentence in (phrasing.text, reword(phrasing.text, rng, particles=True)):
+            labels = clause_labels(sentence, 0, 2, encoder)
+            assert (labels == 0.0).sum() >= 5 and (labels[1:] == 1.0).sum() >= 6, sentence
+
+
+def test_active_words_start_as_nothing_and_leave_out_the_words_they_mark() -> None:
+    from dataclasses import replace
+
+    from policies.learned.ours.modeling import build_model
+    from policies.shared.blocks import TextReader
+
+    reading = replace(TINY, pick_reads_text=True, place_reads_text=True)
+    torch.manual_seed(0)
+    plain = OursModel(reading).eval()
+    for reader in (plain.pick_reader, plain.place_reader):
+        torch.nn.init.normal_(reader.out.weight, std=0.5)
+    weighing = build_model({"config": reading.to_dict(), "state_dict": plain.state_dict()},
+                           config=replace(reading, active_words=True), fresh=("active_words",)).eval()
+    batch = {"image": torch.rand(1, 2, 224, 224), "text": torch.rand(1, 32, 384), "text_mask": torch.ones(1, 32, dtype=torch.bool)}
+    batch["text_mask"][:, 12:] = False
+    with torch.inference_mode():
+        before, after = plain(**batch), weighing(**batch)
+        assert after["active_words"].shape == (1, 32) and "active_words" not in before
+        # Equal logits at the start: the readers read as they did.
+        assert all(torch.allclose(before[k], after[k], atol=1e-5) for k in ("pick_logits", "place_logits"))
+        # A word weighed at -30 is as good as left out.
+        reader = TextReader(32, 2)
+        torch.nn.init.normal_(reader.out.weight, std=0.5)
+        candidates, text = torch.randn(1, 5, 32), torch.randn(1, 8, 32)
+        kept = torch.zeros(1, 8, dtype=torch.bool)
+        logits = torch.full((1, 8), 3.0)
+        logits[:, 5:] = -30.0
+        dropped = kept.clone()
+        dropped[:, 5:] = True
+        assert torch.allclose(reader(candidates, text, kept, logits), reader(candidates, text, dropped), atol=1e-5)
+        assert torch.allclose(reader(candidates, text, kept, torch.zeros(1, 8)), reader(candidates, text, kept), atol=1e-5)
+    with pytest.raises(ValueError, match="give --pick-reads-text or --place-reads-text too"):
+        replace(TINY, active_words=True)
 
 
 def test_a_pick_that_sees_patches_takes_the_patch_under_each_node_and_starts_afresh() -> None:
@@ -593,14 +655,17 @@ def test_a_fine_tuning_trains_only_the_last_blocks_and_the_heads(demos: Path, ch
     # The heads alone, with a place head of the other kind (not told its pick) and text readers before the
     # pick and the place, all starting afresh and all trained.
     heads = tmp_path / "heads.pt"
-    train_ours(str(demos), str(heads), use_graph=False, epochs=1, variants=1, batch_size=8, threads=1,
-               holdout_every=3, init=str(checkpoint), train_blocks=0, pick_reads_text=True, place_reads_text=True,
-               quiet=True)
+    meta = train_ours(str(demos), str(heads), use_graph=False, epochs=1, variants=1, batch_size=8, threads=1,
+                      holdout_every=3, init=str(checkpoint), train_blocks=0, pick_reads_text=True, place_reads_text=True,
+                      active_words=True, quiet=True)
     payload = read_checkpoint(heads)
     assert payload["config"]["place_given_pick"] is False and "place_head.out.1.weight" not in payload["state_dict"]
     for reader in ("pick", "place"):
         assert payload["config"][f"{reader}_reads_text"] is True
         assert payload["state_dict"][f"{reader}_reader.out.weight"].abs().sum() > 0
+    # The words' weights learned from their clause labels (one-step folds here: every word is due).
+    assert payload["config"]["active_words"] is True and payload["state_dict"]["active_words.logit.weight"].abs().sum() > 0
+    assert meta["validation"]["active_words_accuracy"] == 1.0
     assert all(torch.equal(before[k], payload["state_dict"][k]) for k in before if k.startswith("encoder.blocks."))
     # A fine-tuning of that fine-tuning records the whole chain.
     again = train_ours(str(demos), str(tmp_path / "again.pt"), use_graph=False, epochs=1, variants=1, batch_size=8,

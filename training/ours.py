@@ -17,6 +17,7 @@
 from __future__ import annotations
 
 import json
+import re
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -79,6 +80,33 @@ class Tensors:
         return batch
 
 
+_THEN = re.compile(r"\bthen\b", flags=re.IGNORECASE)
+
+
+def clause_labels(text: str, step: int, steps: int, encoder) -> np.ndarray:
+    """(T,) per token of `text` as `encoder` reads it (its max_tokens positions): 1 where the token belongs
+    to the clause of step `step` of a sub-task of `steps` steps, 0 where to another clause, -1 where unknown
+    or padding (left out of the loss). One step: every token is the move's. Two steps (the triangle's two
+    diagonals): the clauses before and after the first "then"; every seen phrasing of a two-step sub-task and
+    every rewording of one (training.rewording.JOINERS) joins them so, and a sentence without it is unknown.
+    The encoder's first and last tokens (MiniLM's [CLS] and [SEP], CLIP's start and end) count as the
+    move's: always weighed in."""
+    mask = encoder.encode(text).mask
+    labels = np.where(mask, 1.0, -1.0).astype(np.float32)
+    if steps == 1:
+        return labels
+    joiner = _THEN.search(text)
+    if steps != 2 or joiner is None:
+        return np.full_like(labels, -1.0)
+    length = int(mask.sum())
+    # The words before "then" tokenise alike alone and in the sentence (both split at the space before it).
+    first_clause = int(encoder.encode(text[:joiner.start()].rstrip()).mask.sum()) - 2
+    position = np.arange(len(mask))
+    labels[(position >= 1) & (position <= first_clause)] = float(step == 0)
+    labels[(position > first_clause) & (position < length - 1)] = float(step == 1)
+    return labels
+
+
 def _text_table(texts: list[str], encoder) -> tuple[dict[str, int], torch.Tensor, torch.Tensor]:
     texts = sorted(set(texts))
     tokens, mask = encoder.encode_batch(texts)
@@ -121,8 +149,11 @@ def build_tensors(samples: list[Sample], config: OursConfig, variants: int, seed
                     else [[s.instruction] * variants for s in samples])
     index, text, text_mask = _text_table([t for texts in instructions for t in texts], encoder)
     views = augmentations(samples, variants, seed, rotation)
+    from tasks.families import get_family
+
     rows: dict[str, list] = {k: [] for k in ("image", "text_index", "pick_px", "place_px", "hands", "completes",
-                                             "success", "node_uv", "node_valid", "graphs", "landmark_px")}
+                                             "success", "node_uv", "node_valid", "graphs", "landmark_px",
+                                             "active_words")}
     scale = config.image_size / samples[0].camera.width
     for sample, texts, transforms in zip(samples, instructions, views):
         for transform, instruction in zip(transforms, texts):
@@ -139,6 +170,9 @@ def build_tensors(samples: list[Sample], config: OursConfig, variants: int, seed
             rows["hands"].append(2 if sample.two_handed else 1)
             rows["completes"].append(sample.completes and not after)
             rows["success"].append(after and sample.completes)
+            if config.active_words:
+                steps = len(get_family(sample.instruction_family).subtasks[sample.subtask].steps)
+                rows["active_words"].append(clause_labels(instruction, sample.subtask_step, steps, encoder))
             if config.use_graph:
                 graph, node_uv = graph_arrays(seen.points, seen.camera, config.nodes, config.image_size)
                 rows["graphs"].append(graph)
@@ -151,6 +185,8 @@ def build_tensors(samples: list[Sample], config: OursConfig, variants: int, seed
            "success": torch.tensor(rows["success"], dtype=torch.float32)}
     landmarks = torch.tensor(np.asarray(rows["landmark_px"]), dtype=torch.float32)
     out.update(landmark_px=torch.nan_to_num(landmarks, nan=0.0), landmark_valid=~torch.isnan(landmarks[..., 0]))
+    if config.active_words:
+        out["active_words"] = torch.tensor(np.asarray(rows["active_words"]), dtype=torch.float32)
     if config.use_graph:
         features = []
         with torch.inference_mode():
@@ -166,14 +202,15 @@ HAND_ORDERS = ("oracle", "either")
 
 def action_loss(out: dict[str, torch.Tensor], pick_px: torch.Tensor, place_px: torch.Tensor, hands: torch.Tensor,
                 config: OursConfig, hand_order: str = "oracle", landmarks: tuple[torch.Tensor, torch.Tensor] | None = None,
-                landmark_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
+                landmark_weight: float = 0.0, active_words: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
     """Pick and place losses plus the two-handed BCE; batch means. A two-handed step's hands are scored
     in the oracle's order (`hand_order="oracle"`: its sub-task's moves, named in the cloth's own frame,
     so the order turns with the cloth) or under the better of the two assignments ("either", the earlier
     checkpoints'). "either" lets each view settle on its own assignment: once views turn the cloth by up
     to 160 degrees, the two heads learned a mixture and picked one corner of each edge. With
     `landmark_weight`, the pick offsets also learn to reach the nearest of `landmarks` (pixels, valid)
-    from every candidate near one (policies.shared.blocks.landmark_offset_loss)."""
+    from every candidate near one (policies.shared.blocks.landmark_offset_loss). `active_words` (B, T): the
+    clause labels (clause_labels) that ActiveWords' logits learn, by BCE over the known tokens."""
     def per_hand(pick: torch.Tensor, place: torch.Tensor) -> torch.Tensor:
         return (point_loss(out["pick_logits"].float(), out["pick_offsets"].float(), out["pick_anchors"],
                            out["pick_valid"], pick, config.pick_sigma_px, 16.0)
@@ -195,6 +232,11 @@ def action_loss(out: dict[str, torch.Tensor], pick_px: torch.Tensor, place_px: t
                                     config.pick_sigma_px, 16.0).mean()
         loss = loss + landmark_weight * 10.0 * snap
         parts["landmarks"] = snap.item()
+    if active_words is not None and (active_words >= 0).any():
+        known = active_words >= 0
+        words = F.binary_cross_entropy_with_logits(out["active_words"].float()[known], active_words[known])
+        loss = loss + words
+        parts["active_words"] = words.item()
     return loss, parts
 
 
@@ -209,12 +251,17 @@ def evaluate_actions(model: OursModel, tensors: Tensors, samples: list[Sample], 
     the oracle's vertex, place error (mm), two-handed accuracy."""
     config = model.config
     rows = torch.arange(len(samples)) * variants
-    predictions = []
+    predictions, words_right, words_known = [], 0, 0
     with torch.inference_mode():
         for first in range(0, len(rows), 64):
             index = rows[first:first + 64]
             out = model(**tensors.inputs(index))
             predictions.append((*model.choose(out, pick_offset), out["two_handed"] > 0))
+            if "active_words" in out:
+                labels = tensors.rows["active_words"][index]
+                known = labels >= 0
+                words_right += int(((out["active_words"] > 0).float() == labels)[known].sum())
+                words_known += int(known.sum())
     picks = torch.cat([p[0] for p in predictions]).double().numpy()
     places = torch.cat([p[1] for p in predictions]).double().numpy()
     two_handed = torch.cat([p[2] for p in predictions]).numpy()
@@ -246,7 +293,8 @@ def evaluate_actions(model: OursModel, tensors: Tensors, samples: list[Sample], 
             "pick_error_mm_median": float(np.median(pick_mm)), "place_error_mm_median": float(np.median(place_mm)),
             "place_within_5mm": float(np.mean(place_mm <= 5.0)),
             "two_handed_accuracy": float(np.mean(two_handed == np.array([s.two_handed for s in samples]))),
-            "hands": len(vertex_hits), "per_family": per_family}
+            "hands": len(vertex_hits), "per_family": per_family,
+            **({"active_words_accuracy": words_right / words_known} if words_known else {})}
 
 
 def train_classifiers(model: OursModel, before: Tensors, after: Tensors, train_count: int, epochs: int = 200,
@@ -294,6 +342,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                threads: int = 2, demos: int | None = None, holdout_every: int = 10, paraphrase: bool = True,
                rotation: str = "pose-range", hand_order: str = "oracle", place_given_pick: bool = False,
                pick_reads_text: bool = False, place_reads_text: bool = False, pick_sees_patches: bool = False,
+               active_words: bool = False,
                precision: str = "auto", init: str | None = None, train_blocks: int | None = None,
                relabel: bool = False, cross_family: bool = False, oracle_states: bool = False, midway: bool = False,
                reworded: float = 0.0, particles: bool = False, landmark_offsets: float = 0.0, quiet: bool = False,
@@ -301,7 +350,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png).
 
     `init`: start from this checkpoint's weights (the same configuration, but for the kind of place head,
-    the text readers, `pick_reads_text` and `place_reads_text`, and `pick_sees_patches`: SWITCHABLE_HEADS,
+    the text readers, `pick_reads_text` and `place_reads_text`, `pick_sees_patches` and `active_words`: SWITCHABLE_HEADS,
     whose modules then start afresh; its frozen edge GNN too) instead of a fresh network. `train_blocks`
     (with `init`): train only the last N encoder blocks (0: none) and the heads; the frozen part's output is
     computed once per training row, so an epoch costs the trained part only. `relabel`: train on
@@ -339,7 +388,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     config = replace(preset(config_name, use_graph), text_encoder=text_encoder, text_width=encoder.width,
                      text_tokens=encoder.max_tokens, place_given_pick=place_given_pick,
                      pick_reads_text=pick_reads_text, place_reads_text=place_reads_text,
-                     pick_sees_patches=pick_sees_patches)
+                     pick_sees_patches=pick_sees_patches, active_words=active_words)
     files = dataset_files(data)
     demonstrations = [d for path in files for d in read_demonstrations(path, demos)]
     per_family = {f: sum(d.family == f for d in demonstrations) for f in dict.fromkeys(d.family for d in demonstrations)}
@@ -396,7 +445,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
         else:
             out = model(**train_tensors.inputs(batch), **given)
         return action_loss(out, rows["pick_px"][batch], rows["place_px"][batch], rows["hands"][batch], config, hand_order,
-                           (rows["landmark_px"][batch], rows["landmark_valid"][batch]), landmark_offsets)
+                           (rows["landmark_px"][batch], rows["landmark_valid"][batch]), landmark_offsets,
+                           rows["active_words"][batch] if config.active_words else None)
 
     loop = LoopConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, bf16=uses_bf16(precision))
     log = train(model, len(train_tensors), loss_fn,
@@ -446,7 +496,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
 #: (the data that trained them fit them already) and the new input would add nothing.
 SWITCHABLE_HEADS = {"place_given_pick": ("place_head",), "pick_reads_text": ("pick_reader",),
                     "place_reads_text": ("place_reader",),
-                    "pick_sees_patches": ("pick_patch", "pick_reader", "pick_head")}
+                    "pick_sees_patches": ("pick_patch", "pick_reader", "pick_head"), "active_words": ("active_words",)}
 
 
 def _initial_model(path: str, config: OursConfig, train_blocks: int | None) -> OursModel:
@@ -469,7 +519,7 @@ def _initial_model(path: str, config: OursConfig, train_blocks: int | None) -> O
 
 #: What a fine-tuning with frozen first blocks trains besides the last blocks: the final norm and the action heads.
 FINE_TUNED_HEADS = ("encoder.norm.", "pick_patch.", "pick_reader.", "pick_head.", "place_reader.", "place_head.",
-                    "two_handed.")
+                    "two_handed.", "active_words.")
 
 
 def _trained_in_fine_tuning(name: str, frozen_blocks: int) -> bool:

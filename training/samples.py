@@ -59,6 +59,7 @@ class Sample:
     relabelled: bool = False    # another seen sub-task's oracle action from this state (relabelled_samples)
     landmark_px: np.ndarray | None = None   # (M, 2) the visible graspable landmarks (graspable_landmarks)
     subtask_family: str | None = None   # the family `subtask` belongs to, where not the cloth's (cross_family_samples)
+    subtask_step: int = 0       # which of its sub-task's steps this is (0: the first; the triangle's second diagonal: 1)
 
     @property
     def instruction_family(self) -> str:
@@ -115,7 +116,8 @@ def is_validation(instance: int, every: int = VALIDATION_EVERY) -> bool:
 def samples_of(demo: Demonstration) -> list[Sample]:
     return [Sample(demo.family, demo.instance, t, demo.camera, demo.depth_m[t], demo.mask[t], demo.depth_m[t + 1],
                    demo.mask[t + 1], demo.instruction[t], demo.rotation_deg, demo.subtask[t], demo.pick_px[t], demo.place_px[t], bool(demo.two_handed[t]),
-                   bool(demo.done[t]), demo.particles[t], demo.grasped_vertex[t], landmark_px=visible_landmarks_px(demo, t))
+                   bool(demo.done[t]), demo.particles[t], demo.grasped_vertex[t], landmark_px=visible_landmarks_px(demo, t),
+                   subtask_step=demo.subtask[:t].count(demo.subtask[t]))
             for t in demo.policy_steps()]
 
 
@@ -263,7 +265,8 @@ def _oracle_label(demo: Demonstration, t: int, outline: frozenset[int], family: 
                   phrasings[int(rng.integers(len(phrasings)))].text, demo.rotation_deg, subtask.id,
                   demo.camera.world_to_pixel(pick), demo.camera.world_to_pixel(place), len(moves) == 2,
                   k == len(subtask.steps) - 1, demo.particles[t], vertex, relabelled=True,
-                  landmark_px=visible_landmarks_px(demo, t), subtask_family=None if family == demo.family else family)
+                  landmark_px=visible_landmarks_px(demo, t), subtask_family=None if family == demo.family else family,
+                  subtask_step=k)
 
 
 def split_samples(demos: Iterable[Demonstration], every: int = VALIDATION_EVERY, relabel: bool = False,

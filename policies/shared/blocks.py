@@ -7,6 +7,8 @@
   so that the chosen point is as precise as the regression, not as coarse as the candidates;
 - :class:`TextReader`: candidate tokens reading the instruction's tokens (cross-attention) before a
   head scores them, so a word can choose a candidate directly rather than only through the encoder;
+- :class:`ActiveWords`: which of the instruction's tokens describe the move to make now (a triangle
+  instruction names two folds), so that the readers can weigh those words over the rest;
 - :class:`RelativePointHead`: a PointHead whose candidates are also told where they lie relative to a
   given point of their hand (the place relative to its pick, as Transporter networks and CLIPort
   condition the place on the pick);
@@ -65,14 +67,45 @@ class TextReader(nn.Module):
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
 
-    def forward(self, candidates: torch.Tensor, text: torch.Tensor, text_padding: torch.Tensor) -> torch.Tensor:
-        """`text_padding` (B, T) is True on text tokens to ignore (at least one must be kept per row)."""
+    def forward(self, candidates: torch.Tensor, text: torch.Tensor, text_padding: torch.Tensor,
+                text_logits: torch.Tensor | None = None) -> torch.Tensor:
+        """`text_padding` (B, T) is True on text tokens to ignore (at least one must be kept per row).
+        `text_logits` (B, T): each token is weighed by its sigmoid (ActiveWords), i.e. log-sigmoid is
+        added to its attention scores; a token at -20 is all but left out, equal logits change nothing."""
         batch, count, dim = candidates.shape
         per_head = dim // self.heads
         q = self.query(self.norm_query(candidates)).view(batch, count, self.heads, per_head).transpose(1, 2)
         k, v = self.key_value(self.norm_text(text)).view(batch, -1, 2, self.heads, per_head).permute(2, 0, 3, 1, 4)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=~text_padding[:, None, None, :])
+        if text_logits is None:
+            mask = ~text_padding[:, None, None, :]
+        else:
+            bias = F.logsigmoid(text_logits.float()).masked_fill(text_padding, float("-inf"))
+            mask = bias[:, None, None, :].to(q.dtype)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         return candidates + self.out(y.transpose(1, 2).reshape(batch, count, dim))
+
+
+class ActiveWords(nn.Module):
+    """A logit per instruction token: does this token describe the move to make now? The text tokens
+    first read the observation's tokens (a TextReader with the roles turned round: text queries, scene
+    keys), since which clause is due shows in the cloth: before a triangle's first diagonal its first
+    clause, after it the second. Trained on clause labels (training.ours.clause_labels); its logits
+    start equal (bias 4, zero weights), so a reader weighing words by them starts as it was. Its own
+    reader's projection does not start at zero: with both at zero neither would get a gradient from the
+    scene at first, and a first training left the clause after a first diagonal undecided."""
+
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.reader = TextReader(dim, heads)
+        self.reader.out.reset_parameters()
+        self.norm = nn.LayerNorm(dim)
+        self.logit = nn.Linear(dim, 1)
+        nn.init.zeros_(self.logit.weight)
+        nn.init.constant_(self.logit.bias, 4.0)
+
+    def forward(self, text: torch.Tensor, scene: torch.Tensor, scene_padding: torch.Tensor) -> torch.Tensor:
+        """text (B, T, D), scene (B, S, D) with `scene_padding` (B, S) True on tokens to ignore -> (B, T)."""
+        return self.logit(self.norm(self.reader(text, scene, scene_padding))).squeeze(-1)
 
 
 class Encoder(nn.Module):

@@ -64,11 +64,19 @@ class OursConfig:
     # shipped checkpoints (docs/learned_policies.md, "Patches under the nodes"). Off in a checkpoint
     # without the key.
     pick_sees_patches: bool = False
+    # The text readers weigh each word by whether it describes the move to make now (blocks.ActiveWords,
+    # trained on clause labels; `bench train --active-words`): a triangle instruction names two folds, and
+    # after the first the second clause's corner is the one to pick. Needs a reader. Off in a checkpoint
+    # without the key.
+    active_words: bool = False
 
     def __post_init__(self) -> None:
         if self.pick_sees_patches and not self.use_graph:
             raise ValueError("pick_sees_patches (bench train --pick-sees-patches) gives graph nodes their patch: "
                              "it is for ours; ours-nograph's pick candidates are the patches already")
+        if self.active_words and not (self.pick_reads_text or self.place_reads_text):
+            raise ValueError("active_words (bench train --active-words) weighs the words a text reader reads: "
+                             "give --pick-reads-text or --place-reads-text too")
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> "OursConfig":

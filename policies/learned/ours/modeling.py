@@ -9,7 +9,8 @@ Tokens, in this order, each set led by a learned head token and tagged with its 
 A pre-LN Transformer encoder mixes them. `PointHead`s choose the pick over graph nodes (or patches; with
 `pick_sees_patches` each node first adds the patch token under it; with `pick_reads_text` the candidates
 then read the text tokens, `TextReader`) and the place over patches
-(with `place_reads_text`, read by a reader of their own), each with a regressed offset (with
+(with `place_reads_text`, read by a reader of their own; with `active_words` both readers weigh each word
+by whether it describes the move due now, `ActiveWords`), each with a regressed offset (with
 `place_given_pick`, the place sees every patch's displacement from its hand's pick: the pick the network
 chose, or in training the oracle's);
 small MLPs over the head tokens say whether both hands act (`two_handed`), whether this action
@@ -31,7 +32,8 @@ from torch.nn import functional as F
 
 from policies.base import PolicyLoadError, PolicyOutput
 from policies.learned.ours.configuration import CHECKPOINT_FORMAT, OursConfig
-from policies.shared.blocks import Encoder, PointHead, RelativePointHead, TextReader, choose_points, fourier_features
+from policies.shared.blocks import (ActiveWords, Encoder, PointHead, RelativePointHead, TextReader, choose_points,
+                                    fourier_features)
 from policies.shared.graph import visible_graph
 from policies.shared.observation import CLOTH_SURFACE_ABOVE_VERTEX_M, image_input, lift_pixel
 from tasks.camera import CameraInfo
@@ -101,6 +103,8 @@ class OursModel(nn.Module):
             self.pick_reader = TextReader(dim, config.heads)
         if config.place_reads_text:
             self.place_reader = TextReader(dim, config.heads)
+        if config.active_words:
+            self.active_words = ActiveWords(dim, config.heads)
         self.place_head = RelativePointHead(dim, config.image_size) if config.place_given_pick else PointHead(dim)
         heads = 3 if config.use_graph else 2
         self.two_handed = nn.Sequential(nn.LayerNorm(heads * dim), nn.Linear(heads * dim, 1))
@@ -170,12 +174,15 @@ class OursModel(nn.Module):
         else:
             candidates, pick_anchors, pick_valid = patch_tokens, anchors, patch_valid
         text, text_padding = tokens[:, 1:text_end], padding[:, 1:text_end]
+        # The scene the words are read against: the image's and the graph's tokens, head tokens included.
+        active = (self.active_words(text, tokens[:, text_end:], padding[:, text_end:])
+                  if self.config.active_words else None)
         if self.config.pick_sees_patches:
             candidates = candidates + self.pick_patch(patch_at(patch_tokens, node_uv, self.config))
         if self.config.pick_reads_text:
-            candidates = self.pick_reader(candidates, text, text_padding)
+            candidates = self.pick_reader(candidates, text, text_padding, active)
         if self.config.place_reads_text:
-            patch_tokens = self.place_reader(patch_tokens, text, text_padding)
+            patch_tokens = self.place_reader(patch_tokens, text, text_padding, active)
         pick_logits, pick_offsets = self.pick_head(candidates)
         if self.config.place_given_pick:
             if pick_px is None:
@@ -186,7 +193,8 @@ class OursModel(nn.Module):
         return {"pick_logits": pick_logits, "pick_offsets": pick_offsets, "pick_anchors": pick_anchors,
                 "pick_valid": pick_valid, "place_logits": place_logits, "place_offsets": place_offsets,
                 "place_anchors": anchors, "place_valid": patch_valid, "pooled": pooled, "patch_tokens": patch_tokens,
-                "two_handed": self.two_handed(pooled).squeeze(-1)}
+                "two_handed": self.two_handed(pooled).squeeze(-1),
+                **({} if active is None else {"active_words": active})}
 
     def choose(self, out: dict[str, torch.Tensor], pick_offset: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """Each hand's pick and place pixels (B, hands, 2) from `forward`'s output; without `pick_offset` the
