@@ -144,13 +144,12 @@ def build_tensors(samples: list[Sample], config: OursConfig, variants: int, seed
     of its sub-task (a fraction `reworded` of them reworded); with `after`, the observations after each step
     instead (for the success classifier, one variant)."""
     from policies.shared.edge_gnn import graph_batch
+    from tasks.families import get_family
 
     instructions = (paraphrases(samples, variants, seed, reworded, particles) if paraphrase
                     else [[s.instruction] * variants for s in samples])
     index, text, text_mask = _text_table([t for texts in instructions for t in texts], encoder)
     views = augmentations(samples, variants, seed, rotation)
-    from tasks.families import get_family
-
     rows: dict[str, list] = {k: [] for k in ("image", "text_index", "pick_px", "place_px", "hands", "completes",
                                              "success", "node_uv", "node_valid", "graphs", "landmark_px",
                                              "active_words")}
@@ -248,7 +247,8 @@ def _metres_per_pixel(sample: Sample, image_size: int) -> float:
 def evaluate_actions(model: OursModel, tensors: Tensors, samples: list[Sample], variants: int,
                      pick_offset: bool = True) -> dict[str, float]:
     """Validation metrics on the un-augmented variant of every sample: pick within 1 cm, picks that take
-    the oracle's vertex, place error (mm), two-handed accuracy."""
+    the oracle's vertex, place error (mm), two-handed accuracy; with `active_words`, the share of the known
+    words (clause_labels) whose logit says due or not as their label does."""
     config = model.config
     rows = torch.arange(len(samples)) * variants
     predictions, words_right, words_known = [], 0, 0
