@@ -181,13 +181,17 @@ def _parser() -> argparse.ArgumentParser:
     trainer.add_argument("--active-words", action="store_true",
                          help="the text readers weigh each word by whether it describes the move due now (a head "
                               "learned from clause labels: a triangle's first clause, then its second)")
+    trainer.add_argument("--move-index", action="store_true",
+                         help="the text readers are told how many moves the policy has made under the instruction "
+                              "(0, 1, 2 or more; counted by the policy as it acts): which clause of a two-fold "
+                              "instruction is due need not be read from the cloth")
     trainer.add_argument("--precision", default="auto", choices=("auto", "bf16", "float32"),
                          help="auto (default): bf16 autocast where the CPU computes bf16 natively (AVX512-BF16, "
                               "AMX), float32 elsewhere, where emulated bf16 is about 10x slower")
     trainer.add_argument("--init", default=None, metavar="CHECKPOINT",
                          help="fine-tune: start from this checkpoint's network (same configuration but for the "
-                              "kind of place head, the text readers, --pick-sees-patches and --active-words, "
-                              "which then start afresh; its edge GNN)")
+                              "kind of place head, the text readers, --pick-sees-patches, --active-words and "
+                              "--move-index, which then start afresh; its edge GNN)")
     trainer.add_argument("--train-blocks", type=int, default=None, metavar="N",
                          help="with --init: train only the last N encoder blocks (0: none) and the heads (the frozen "
                               "blocks' output is computed once, so an epoch costs the trained part only)")
@@ -198,6 +202,10 @@ def _parser() -> argparse.ArgumentParser:
                          help="also label each state with the first folds of the other families folding the same "
                               "cloth, where their corners have not moved (a corner-fold state with a seen "
                               "triangle's first fold; training.samples.cross_family_samples)")
+    trainer.add_argument("--clauses", action="store_true",
+                         help="also label every step of a two-step sub-task (the triangle's diagonals) with that move "
+                              "named alone: the first clause of a seen phrasing of a sub-task beginning with it "
+                              "(training.samples.clause_samples)")
     trainer.add_argument("--midway", action="store_true",
                          help="also label each state midway through a sub-task with the family's other seen first "
                               "folds whose corners have not moved (after the triangle's first diagonal, the "
@@ -481,10 +489,10 @@ def _train(args: argparse.Namespace, command: str) -> int:
                                 rotation=args.rotation, hand_order=args.hand_order,
                                 place_given_pick=args.place_given_pick, pick_reads_text=args.pick_reads_text,
                                 place_reads_text=args.place_reads_text, pick_sees_patches=args.pick_sees_patches,
-                                active_words=args.active_words, precision=args.precision,
+                                active_words=args.active_words, move_index=args.move_index, precision=args.precision,
                                 init=args.init, train_blocks=args.train_blocks, relabel=args.relabel,
                                 cross_family=args.cross_family, oracle_states=args.oracle_states,
-                                midway=args.midway,
+                                midway=args.midway, clauses=args.clauses,
                                 reworded=args.reworded, particles=args.particles,
                                 landmark_offsets=args.landmark_offsets, quiet=args.quiet,
                                 command=command)

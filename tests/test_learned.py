@@ -276,6 +276,44 @@ def test_midway_samples_label_the_state_after_a_first_diagonal_with_both_free_co
     assert len(train) == len(plain) + 2 and len(validation) == 2
 
 
+def test_clause_samples_name_each_diagonal_alone_with_a_seen_first_clause(triangle_demos: Path, demos: Path) -> None:
+    from tasks.families import get_family
+    from tasks.instructions import instructions_for
+    from training.ours import paraphrases
+    from training.samples import clause_samples, first_clause, samples_of
+
+    assert first_clause("Fold the top right corner to the bottom left corner, then fold the top left corner to "
+                        "the bottom right corner.") == "Fold the top right corner to the bottom left corner."
+    assert first_clause("Bring the top right corner onto the bottom left corner and then the top left corner onto "
+                        "the bottom right corner.") == "Bring the top right corner onto the bottom left corner."
+    assert first_clause("Fold the cloth diagonally from the top right. Then fold it diagonally from the top left") == (
+        "Fold the cloth diagonally from the top right.")
+    assert first_clause("Fold the bottom left corner to the centre.") == "Fold the bottom left corner to the centre."
+    triangle = get_family("triangle")
+    first_clauses = {first_clause(i.text) for s in triangle.subtasks.values() if s.role == "seen"
+                     for i in instructions_for("triangle", s.id, "seen")}
+    for demo in read_demonstrations(demo_path(triangle_demos, "triangle")):
+        own = samples_of(demo)
+        alone = clause_samples(own)
+        assert [s.instruction for s in alone] == [s.instruction for s in clause_samples(own)]   # deterministic
+        assert len(alone) == len(own) == 2
+        for sample, clause in zip(own, alone):
+            move = triangle.subtasks[sample.subtask].steps[sample.subtask_step]
+            # The same state and action, read as the move alone: a seen sub-task that begins with it.
+            assert triangle.subtasks[clause.subtask].steps[0] == move and triangle.subtasks[clause.subtask].role == "seen"
+            assert clause.instruction in first_clauses and "then" not in clause.instruction.lower()
+            assert np.array_equal(clause.pick_px, sample.pick_px, equal_nan=True) and np.array_equal(clause.depth, sample.depth)
+            assert clause.single_move and clause.relabelled and clause.subtask_step == 0 and clause.after_depth is None
+        # Paraphrased, a move named alone stays a first clause.
+        for texts in paraphrases(alone, 6, seed=0):
+            assert all(t in first_clauses for t in texts)
+    # One-step sub-tasks are named alone already.
+    assert not any(clause_samples(samples_of(d)) for d in read_demonstrations(demo_path(demos, "corner")))
+    train, _ = split_samples(read_demonstrations(demo_path(triangle_demos, "triangle")), every=2, clauses=True)
+    plain, _ = split_samples(read_demonstrations(demo_path(triangle_demos, "triangle")), every=2)
+    assert len(train) == 2 * len(plain)
+
+
 def test_graspable_landmarks_are_the_seen_picks_and_each_pick_is_one_of_the_visible(demos: Path) -> None:
     from training.samples import graspable_landmarks, relabelled_samples, samples_of
 
@@ -478,6 +516,59 @@ def test_active_words_start_as_nothing_and_leave_out_the_words_they_mark() -> No
         replace(TINY, active_words=True)
 
 
+def test_the_move_index_starts_as_nothing_and_the_policy_counts_its_moves_per_instruction() -> None:
+    from dataclasses import replace
+
+    from policies.base import PolicyOutput
+    from policies.learned.ours.configuration import OursPolicy
+    from policies.learned.ours.modeling import build_model
+    from tasks.primitive import PickPlace
+
+    reading = replace(TINY, pick_reads_text=True, place_reads_text=True)
+    torch.manual_seed(0)
+    plain = OursModel(reading).eval()
+    for reader in (plain.pick_reader, plain.place_reader):
+        torch.nn.init.normal_(reader.out.weight, std=0.5)
+    told = build_model({"config": reading.to_dict(), "state_dict": plain.state_dict()},
+                       config=replace(reading, move_index=True), fresh=("move_embed",)).eval()
+    batch = {"image": torch.rand(2, 2, 224, 224), "text": torch.rand(2, 32, 384), "text_mask": torch.ones(2, 32, dtype=torch.bool)}
+    moves = torch.tensor([0, 1])
+    with torch.inference_mode():
+        before, after = plain(**batch), told(**batch, moves_made=moves)
+        # At zero the count changes nothing: a fine-tuning with it starts where its checkpoint was.
+        assert all(torch.allclose(before[k], after[k], atol=1e-5) for k in ("pick_logits", "place_logits"))
+        torch.nn.init.normal_(told.move_embed.weight)
+        first, second = told(**batch, moves_made=torch.zeros(2, dtype=torch.long)), told(**batch, moves_made=moves)
+        # Learned, it changes what the readers take from the words for the rows whose count differs only.
+        assert torch.equal(first["pick_logits"][0], second["pick_logits"][0])
+        assert not torch.allclose(first["pick_logits"][1], second["pick_logits"][1], atol=1e-3)
+        # Counts past the embedding's last row read as that row ("2 or more").
+        two, many = told(**batch, moves_made=torch.tensor([2, 2])), told(**batch, moves_made=torch.tensor([7, 3]))
+        assert torch.equal(two["pick_logits"], many["pick_logits"])
+    with pytest.raises(ValueError, match="give --pick-reads-text or --place-reads-text too"):
+        replace(TINY, move_index=True)
+
+    class Seen:   # what the policy reads of an observation here: the instruction
+        def __init__(self, instruction: str):
+            self.instruction = instruction
+
+    counts = []
+
+    class Recording:
+        def act(self, observation, pick_offset, vertex_height, moves_made):
+            counts.append(moves_made)
+            return PolicyOutput(PickPlace(np.zeros(3), np.zeros(3)))
+
+    policy = OursPolicy()
+    policy._runtime = Recording()
+    policy.reset(0)
+    for instruction in ("fold A, then B", "fold A, then B", "fold C", "fold A, then B"):
+        policy.act(Seen(instruction))
+    policy.reset(1)
+    policy.act(Seen("fold C"))
+    assert counts == [0, 1, 0, 0, 0]
+
+
 def test_a_pick_that_sees_patches_takes_the_patch_under_each_node_and_starts_afresh() -> None:
     from dataclasses import replace
 
@@ -657,7 +748,7 @@ def test_a_fine_tuning_trains_only_the_last_blocks_and_the_heads(demos: Path, ch
     heads = tmp_path / "heads.pt"
     meta = train_ours(str(demos), str(heads), use_graph=False, epochs=1, variants=1, batch_size=8, threads=1,
                       holdout_every=3, init=str(checkpoint), train_blocks=0, pick_reads_text=True, place_reads_text=True,
-                      active_words=True, quiet=True)
+                      active_words=True, move_index=True, quiet=True)
     payload = read_checkpoint(heads)
     assert payload["config"]["place_given_pick"] is False and "place_head.out.1.weight" not in payload["state_dict"]
     for reader in ("pick", "place"):
@@ -666,6 +757,9 @@ def test_a_fine_tuning_trains_only_the_last_blocks_and_the_heads(demos: Path, ch
     # The words' weights learned from their clause labels (one-step folds here: every word is due).
     assert payload["config"]["active_words"] is True and payload["state_dict"]["active_words.logit.weight"].abs().sum() > 0
     assert meta["validation"]["active_words_accuracy"] == 1.0
+    # The moves' embedding: the rows of moves made learned, the third's (no sub-task here has three steps) not.
+    told = payload["state_dict"]["move_embed.weight"]
+    assert payload["config"]["move_index"] is True and told[0].abs().sum() > 0 and not told[2].any()
     assert all(torch.equal(before[k], payload["state_dict"][k]) for k in before if k.startswith("encoder.blocks."))
     # A fine-tuning of that fine-tuning records the whole chain.
     again = train_ours(str(demos), str(tmp_path / "again.pt"), use_graph=False, epochs=1, variants=1, batch_size=8,

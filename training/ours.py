@@ -35,7 +35,7 @@ from policies.shared.hardware import cpu_kind
 from policies.shared.observation import image_input, lift_pixel
 from training.demos import dataset_files, dataset_hash, read_demonstrations
 from training.loop import LoopConfig, plot_log, train, uses_bf16
-from training.samples import Sample, augmentations, split_samples, view
+from training.samples import Sample, augmentations, first_clause, split_samples, view
 
 GRASP_THRESHOLD_M = 0.02    # tasks.primitive.PrimitiveConfig: the gripper takes the nearest vertex within this
 # A place conditioned on its pick learns from the oracle's pick, moved by this much (network pixels, per
@@ -61,7 +61,9 @@ class Tensors:
         prefix = padding = None
         with torch.no_grad():
             for index in torch.arange(len(self)).split(chunk):
-                t, p = model.embed(**self.inputs(index), blocks=blocks)
+                inputs = self.inputs(index)
+                inputs.pop("moves_made")    # read after the encoder (OursModel.decode)
+                t, p = model.embed(**inputs, blocks=blocks)
                 if prefix is None:
                     prefix = torch.empty((len(self), *t.shape[1:]), dtype=torch.float32)
                     padding = torch.empty((len(self), *p.shape[1:]), dtype=torch.bool)
@@ -73,7 +75,8 @@ class Tensors:
     def inputs(self, index: torch.Tensor) -> dict[str, torch.Tensor]:
         rows = self.rows
         words = rows["text_index"][index]
-        batch = {"image": rows["image"][index].float(), "text": self.text[words], "text_mask": self.text_mask[words]}
+        batch = {"image": rows["image"][index].float(), "text": self.text[words], "text_mask": self.text_mask[words],
+                 "moves_made": rows["moves_made"][index]}
         if "node_features" in rows:
             batch.update(node_features=rows["node_features"][index].float(), node_uv=rows["node_uv"][index],
                          node_valid=rows["node_valid"][index])
@@ -129,6 +132,8 @@ def paraphrases(samples: list[Sample], variants: int, seed: int, reworded: float
     out = []
     for sample in samples:
         pool = [i.text for i in instructions_for(sample.instruction_family, sample.subtask, "seen")] or [sample.instruction]
+        if sample.single_move:   # a move named alone is paraphrased by the other phrasings' first clauses
+            pool = [first_clause(t) for t in pool]
         texts = [sample.instruction] + [pool[int(rng.integers(len(pool)))] for _ in range(variants - 1)]
         if reworded > 0:
             texts = texts[:1] + [reword(t, noise, particles) if noise.random() < reworded else t for t in texts[1:]]
@@ -152,7 +157,7 @@ def build_tensors(samples: list[Sample], config: OursConfig, variants: int, seed
     views = augmentations(samples, variants, seed, rotation)
     rows: dict[str, list] = {k: [] for k in ("image", "text_index", "pick_px", "place_px", "hands", "completes",
                                              "success", "node_uv", "node_valid", "graphs", "landmark_px",
-                                             "active_words")}
+                                             "active_words", "moves_made")}
     scale = config.image_size / samples[0].camera.width
     for sample, texts, transforms in zip(samples, instructions, views):
         for transform, instruction in zip(transforms, texts):
@@ -167,10 +172,11 @@ def build_tensors(samples: list[Sample], config: OursConfig, variants: int, seed
                 landmarks[:len(seen.landmark_px)] = seen.landmark_px[:MAX_LANDMARKS] * scale
             rows["landmark_px"].append(landmarks)
             rows["hands"].append(2 if sample.two_handed else 1)
+            rows["moves_made"].append(sample.subtask_step)
             rows["completes"].append(sample.completes and not after)
             rows["success"].append(after and sample.completes)
             if config.active_words:
-                steps = len(get_family(sample.instruction_family).subtasks[sample.subtask].steps)
+                steps = 1 if sample.single_move else len(get_family(sample.instruction_family).subtasks[sample.subtask].steps)
                 rows["active_words"].append(clause_labels(instruction, sample.subtask_step, steps, encoder))
             if config.use_graph:
                 graph, node_uv = graph_arrays(seen.points, seen.camera, config.nodes, config.image_size)
@@ -180,7 +186,8 @@ def build_tensors(samples: list[Sample], config: OursConfig, variants: int, seed
     out = {"image": torch.stack(rows["image"]), "text_index": torch.tensor(rows["text_index"]),
            "pick_px": torch.tensor(np.asarray(rows["pick_px"]), dtype=torch.float32),
            "place_px": torch.tensor(np.asarray(rows["place_px"]), dtype=torch.float32),
-           "hands": torch.tensor(rows["hands"]), "completes": torch.tensor(rows["completes"], dtype=torch.float32),
+           "hands": torch.tensor(rows["hands"]), "moves_made": torch.tensor(rows["moves_made"], dtype=torch.long),
+           "completes": torch.tensor(rows["completes"], dtype=torch.float32),
            "success": torch.tensor(rows["success"], dtype=torch.float32)}
     landmarks = torch.tensor(np.asarray(rows["landmark_px"]), dtype=torch.float32)
     out.update(landmark_px=torch.nan_to_num(landmarks, nan=0.0), landmark_valid=~torch.isnan(landmarks[..., 0]))
@@ -342,21 +349,24 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                threads: int = 2, demos: int | None = None, holdout_every: int = 10, paraphrase: bool = True,
                rotation: str = "pose-range", hand_order: str = "oracle", place_given_pick: bool = False,
                pick_reads_text: bool = False, place_reads_text: bool = False, pick_sees_patches: bool = False,
-               active_words: bool = False,
+               active_words: bool = False, move_index: bool = False,
                precision: str = "auto", init: str | None = None, train_blocks: int | None = None,
                relabel: bool = False, cross_family: bool = False, oracle_states: bool = False, midway: bool = False,
+               clauses: bool = False,
                reworded: float = 0.0, particles: bool = False, landmark_offsets: float = 0.0, quiet: bool = False,
                command: str = "") -> dict[str, Any]:
     """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png).
 
     `init`: start from this checkpoint's weights (the same configuration, but for the kind of place head,
-    the text readers, `pick_reads_text` and `place_reads_text`, `pick_sees_patches` and `active_words`: SWITCHABLE_HEADS,
+    the text readers, `pick_reads_text` and `place_reads_text`, `pick_sees_patches`, `active_words` and
+    `move_index`: SWITCHABLE_HEADS,
     whose modules then start afresh; its frozen edge GNN too) instead of a fresh network. `train_blocks`
     (with `init`): train only the last N encoder blocks (0: none) and the heads; the frozen part's output is
     computed once per training row, so an epoch costs the trained part only. `relabel`: train on
     training.samples.relabelled_samples too (other seen sub-tasks' oracle actions from the same states);
     `cross_family`: training.samples.cross_family_samples too (the other towel family's first folds).
     `midway`: training.samples.midway_samples too (the family's other first folds midway through a sub-task).
+    `clauses`: training.samples.clause_samples of all those (each step of a two-step sub-task named alone).
     `oracle_states`: all also label the states before the oracle's unseen sub-tasks (relabelled_states).
     `reworded`: the fraction of paraphrased views whose instruction is reworded (training.rewording);
     `particles`: that rewording also gives verbs particles ("fold up") and ends on "and press it down".
@@ -388,12 +398,12 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     config = replace(preset(config_name, use_graph), text_encoder=text_encoder, text_width=encoder.width,
                      text_tokens=encoder.max_tokens, place_given_pick=place_given_pick,
                      pick_reads_text=pick_reads_text, place_reads_text=place_reads_text,
-                     pick_sees_patches=pick_sees_patches, active_words=active_words)
+                     pick_sees_patches=pick_sees_patches, active_words=active_words, move_index=move_index)
     files = dataset_files(data)
     demonstrations = [d for path in files for d in read_demonstrations(path, demos)]
     per_family = {f: sum(d.family == f for d in demonstrations) for f in dict.fromkeys(d.family for d in demonstrations)}
     train_samples, validation_samples = split_samples(demonstrations, holdout_every, relabel, cross_family,
-                                                        oracle_states, midway)
+                                                        oracle_states, midway, clauses)
     del demonstrations
     gnn = start = None
     if init is not None:
@@ -430,7 +440,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 **({"relabel": True} if relabel else {}),
                 **({"cross_family": True} if cross_family else {}), **({"reworded": reworded} if reworded else {}),
                 **({"oracle_states": True} if oracle_states else {}), **({"midway": True} if midway else {}),
-                **({"particles": True} if particles else {}),
+                **({"clauses": True} if clauses else {}), **({"particles": True} if particles else {}),
                 **({"landmark_offsets": landmark_offsets} if landmark_offsets else {})}
 
     if config.place_given_pick:
@@ -441,7 +451,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
         given = {"pick_px": rows["pick_px"][batch] + jitter[batch]} if config.place_given_pick else {}
         if frozen_blocks:
             graph = {"node_uv": rows["node_uv"][batch], "node_valid": rows["node_valid"][batch]} if config.use_graph else {}
-            out = model.decode(rows["prefix"][batch], rows["padding"][batch], **graph, **given, first_block=frozen_blocks)
+            out = model.decode(rows["prefix"][batch], rows["padding"][batch], **graph, **given, first_block=frozen_blocks,
+                               moves_made=rows["moves_made"][batch])
         else:
             out = model(**train_tensors.inputs(batch), **given)
         return action_loss(out, rows["pick_px"][batch], rows["place_px"][batch], rows["hands"][batch], config, hand_order,
@@ -477,7 +488,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 "validation_samples": len(validation_samples), "variants": variants, "paraphrase": paraphrase, "rotation": rotation,
                 "hand_order": hand_order, **({"cross_family": True} if cross_family else {}),
                 **({"oracle_states": True} if oracle_states else {}), **({"midway": True} if midway else {}),
-                **({"reworded": reworded} if reworded else {}),
+                **({"clauses": True} if clauses else {}), **({"reworded": reworded} if reworded else {}),
                 **({"particles": True} if particles else {}),
                 **({"landmark_offsets": landmark_offsets} if landmark_offsets else {}), "loop": asdict(loop),
                 "seconds": round(training_s, 1), "preparation_seconds": round(prepared_s, 1), "threads": threads,
@@ -496,7 +507,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
 #: (the data that trained them fit them already) and the new input would add nothing.
 SWITCHABLE_HEADS = {"place_given_pick": ("place_head",), "pick_reads_text": ("pick_reader",),
                     "place_reads_text": ("place_reader",),
-                    "pick_sees_patches": ("pick_patch", "pick_reader", "pick_head"), "active_words": ("active_words",)}
+                    "pick_sees_patches": ("pick_patch", "pick_reader", "pick_head"), "active_words": ("active_words",),
+                    "move_index": ("move_embed",)}
 
 
 def _initial_model(path: str, config: OursConfig, train_blocks: int | None) -> OursModel:
@@ -519,7 +531,7 @@ def _initial_model(path: str, config: OursConfig, train_blocks: int | None) -> O
 
 #: What a fine-tuning with frozen first blocks trains besides the last blocks: the final norm and the action heads.
 FINE_TUNED_HEADS = ("encoder.norm.", "pick_patch.", "pick_reader.", "pick_head.", "place_reader.", "place_head.",
-                    "two_handed.", "active_words.")
+                    "two_handed.", "active_words.", "move_embed.")
 
 
 def _trained_in_fine_tuning(name: str, frozen_blocks: int) -> bool:

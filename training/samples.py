@@ -22,8 +22,9 @@ Two rotation schemes (`ROTATIONS`):
 from __future__ import annotations
 
 import functools
+import re
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -60,6 +61,7 @@ class Sample:
     landmark_px: np.ndarray | None = None   # (M, 2) the visible graspable landmarks (graspable_landmarks)
     subtask_family: str | None = None   # the family `subtask` belongs to, where not the cloth's (cross_family_samples)
     subtask_step: int = 0       # which of its sub-task's steps this is (0: the first; the triangle's second diagonal: 1)
+    single_move: bool = False   # the instruction is the first clause alone of `subtask`'s phrasings (clause_samples)
 
     @property
     def instruction_family(self) -> str:
@@ -269,13 +271,57 @@ def _oracle_label(demo: Demonstration, t: int, outline: frozenset[int], family: 
                   subtask_step=k)
 
 
+# What joins a two-step sub-task's clauses in its seen phrasings and their rewordings (training.rewording.JOINERS).
+_JOINER = re.compile(r"(?:[,;.]\s*|\s+)(?:and\s+)?then\b", flags=re.IGNORECASE)
+
+
+def first_clause(text: str) -> str:
+    """The first clause of a two-step phrasing as a sentence of its own ("Fold the bottom right corner to the
+    top left corner, then ..." -> "Fold the bottom right corner to the top left corner."); `text` itself
+    when nothing joins a second clause to it."""
+    joiner = _JOINER.search(text)
+    return text if joiner is None else text[:joiner.start()].rstrip(" ,;") + "."
+
+
+def clause_samples(samples: Sequence[Sample]) -> list[Sample]:
+    """Every sample whose label is one step of a sub-task of several (the triangle's diagonals), labelled
+    the same but read as that move alone: the first clause of a seen phrasing of a seen sub-task that
+    begins with this move ("Fold the bottom right corner to the top left corner."). A seen two-step
+    phrasing names each corner inside a long sentence that the corner fold's short ones never resemble, so
+    the words for the bottom-right corner went with the triangle's sentences only and the corner fold's
+    unseen task ("fold the bottom right corner to the centre") read as its seen bottom-left corner; a
+    clause alone is a short sentence of the corner fold's shape naming that corner. Only seen moves, each
+    described by a seen phrasing's own clause: no evaluated split's instruction is written. No observation
+    after (as relabelled_samples)."""
+    from tasks.families import get_family
+    from tasks.instructions import instructions_for
+
+    out = []
+    for sample in samples:
+        family = get_family(sample.instruction_family)
+        subtask = family.subtasks[sample.subtask]
+        if len(subtask.steps) < 2 or sample.single_move:
+            continue
+        move = subtask.steps[sample.subtask_step]
+        starting = [s for s in sorted(family.subtasks.values(), key=lambda s: s.id) if s.role == "seen" and s.steps[0] == move]
+        if not starting:
+            continue
+        phrasings = instructions_for(family.id, starting[0].id, "seen")
+        rng = np.random.default_rng([sample.instance, sample.step, sample.subtask_step, 17])
+        text = first_clause(phrasings[int(rng.integers(len(phrasings)))].text)
+        out.append(replace(sample, instruction=text, subtask=starting[0].id, subtask_step=0, completes=True,
+                                       after_depth=None, after_mask=None, relabelled=True, single_move=True))
+    return out
+
+
 def split_samples(demos: Iterable[Demonstration], every: int = VALIDATION_EVERY, relabel: bool = False,
                   cross_family: bool = False, oracle_states: bool = False,
-                  midway: bool = False) -> tuple[list[Sample], list[Sample]]:
+                  midway: bool = False, clauses: bool = False) -> tuple[list[Sample], list[Sample]]:
     """(training, validation) samples, every `every`-th instance held out, so no cloth is in both; with
     `relabel`, the training samples also hold `relabelled_samples`, with `cross_family` the
     `cross_family_samples`, with `midway` the `midway_samples`, all from the oracle's states too with
-    `oracle_states` (validation stays the oracle's own steps)."""
+    `oracle_states` (validation stays the oracle's own steps); with `clauses`, the `clause_samples` of all
+    of those."""
     if oracle_states and not (relabel or cross_family or midway):
         raise ValueError("oracle states are relabelled: give --relabel, --cross-family or --midway too")
     train, validation = [], []
@@ -286,6 +332,8 @@ def split_samples(demos: Iterable[Demonstration], every: int = VALIDATION_EVERY,
             train.extend(samples_of(demo) + (relabelled_samples(demo, oracle_states) if relabel else [])
                          + (cross_family_samples(demo, oracle_states) if cross_family else [])
                          + (midway_samples(demo, oracle_states) if midway else []))
+    if clauses:
+        train += clause_samples(train)
     if not train or not validation:
         raise ValueError(f"{len(train)} training and {len(validation)} validation samples: every {every}th "
                          f"instance is held out, so each family needs at least {every} demonstrations")

@@ -69,6 +69,12 @@ class OursConfig:
     # after the first the second clause's corner is the one to pick. Needs a reader. Off in a checkpoint
     # without the key.
     active_words: bool = False
+    # The text readers are told how many moves the policy has already made under this instruction (0, 1,
+    # 2 or more; `bench train --move-index`): a learned embedding added to their queries, so which words
+    # they read can depend on it. A triangle instruction names two folds, and its second step otherwise has
+    # to tell from the cloth alone which clause is due. At run time the policy counts its own moves since
+    # the instruction last changed. Needs a reader. Off in a checkpoint without the key.
+    move_index: bool = False
 
     def __post_init__(self) -> None:
         if self.pick_sees_patches and not self.use_graph:
@@ -76,6 +82,9 @@ class OursConfig:
                              "it is for ours; ours-nograph's pick candidates are the patches already")
         if self.active_words and not (self.pick_reads_text or self.place_reads_text):
             raise ValueError("active_words (bench train --active-words) weighs the words a text reader reads: "
+                             "give --pick-reads-text or --place-reads-text too")
+        if self.move_index and not (self.pick_reads_text or self.place_reads_text):
+            raise ValueError("move_index (bench train --move-index) tells the text readers which move is due: "
                              "give --pick-reads-text or --place-reads-text too")
 
     @classmethod
@@ -126,6 +135,8 @@ class OursPolicy(Policy):
         self.pick_offset, self.threads, self.clip_weights = pick_offset, threads, clip_weights
         self.vertex_height = vertex_height
         self._runtime = None
+        self._instruction: str | None = None
+        self._moves_made = 0
 
     @classmethod
     def default_checkpoint(cls) -> Path:
@@ -150,10 +161,19 @@ class OursPolicy(Policy):
         policy._runtime = untrained_runtime(preset(config_name, cls.use_graph), policy.threads)
         return policy
 
+    def reset(self, seed: int) -> None:
+        self._instruction, self._moves_made = None, 0
+
     def act(self, observation, env=None) -> PolicyOutput:
         if self._runtime is None:
             raise PolicyLoadError(f"policy {self.name!r} has no network: build it with from_checkpoint(path)")
-        return self._runtime.act(observation, pick_offset=self.pick_offset, vertex_height=self.vertex_height)
+        # The moves made under the instruction in force (a checkpoint with `move_index` reads the count).
+        if observation.instruction != self._instruction:
+            self._instruction, self._moves_made = observation.instruction, 0
+        output = self._runtime.act(observation, pick_offset=self.pick_offset, vertex_height=self.vertex_height,
+                                   moves_made=self._moves_made)
+        self._moves_made += 1
+        return output
 
     def info(self) -> PolicyInfo:
         if self._runtime is None:

@@ -10,7 +10,8 @@ A pre-LN Transformer encoder mixes them. `PointHead`s choose the pick over graph
 `pick_sees_patches` each node first adds the patch token under it; with `pick_reads_text` the candidates
 then read the text tokens, `TextReader`) and the place over patches
 (with `place_reads_text`, read by a reader of their own; with `active_words` both readers weigh each word
-by whether it describes the move due now, `ActiveWords`), each with a regressed offset (with
+by whether it describes the move due now, `ActiveWords`; with `move_index` both readers' queries add an
+embedding of how many moves the instruction has had), each with a regressed offset (with
 `place_given_pick`, the place sees every patch's displacement from its hand's pick: the pick the network
 chose, or in training the oracle's);
 small MLPs over the head tokens say whether both hands act (`two_handed`), whether this action
@@ -43,6 +44,7 @@ from tasks.scene import MAX_ACTION_HEIGHT_M, WORKSPACE_HALF_M
 HEIGHT_SCALE = 10.0     # height map metres -> network units (a 5 cm stack reads 0.5)
 FOURIER_BANDS = 8
 MODALITIES = ("text", "image", "graph")
+MOVES_TOLD = 3          # `move_index` tells 0, 1, or 2 and more moves made under the instruction
 
 
 def image_channels(heights: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -105,6 +107,10 @@ class OursModel(nn.Module):
             self.place_reader = TextReader(dim, config.heads)
         if config.active_words:
             self.active_words = ActiveWords(dim, config.heads)
+        if config.move_index:
+            # At zero, a network fine-tuned with it starts as it was.
+            self.move_embed = nn.Embedding(MOVES_TOLD, dim)
+            nn.init.zeros_(self.move_embed.weight)
         self.place_head = RelativePointHead(dim, config.image_size) if config.place_given_pick else PointHead(dim)
         heads = 3 if config.use_graph else 2
         self.two_handed = nn.Sequential(nn.LayerNorm(heads * dim), nn.Linear(heads * dim, 1))
@@ -126,11 +132,13 @@ class OursModel(nn.Module):
 
     def forward(self, image: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor,
                 node_features: torch.Tensor | None = None, node_uv: torch.Tensor | None = None,
-                node_valid: torch.Tensor | None = None, pick_px: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                node_valid: torch.Tensor | None = None, pick_px: torch.Tensor | None = None,
+                moves_made: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """`pick_px` (B, hands, 2): the picks the place is conditioned on (training: the oracle's); by
-        default the network's own choice."""
+        default the network's own choice. `moves_made` (B,): moves already made under the instruction
+        (read with `move_index`; default none)."""
         tokens, padding = self.embed(image, text, text_mask, node_features, node_uv, node_valid)
-        return self.decode(tokens, padding, node_uv, node_valid, pick_px)
+        return self.decode(tokens, padding, node_uv, node_valid, pick_px, moves_made=moves_made)
 
     def embed(self, image: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor,
               node_features: torch.Tensor | None = None, node_uv: torch.Tensor | None = None,
@@ -155,7 +163,7 @@ class OursModel(nn.Module):
 
     def decode(self, tokens: torch.Tensor, padding: torch.Tensor, node_uv: torch.Tensor | None = None,
                node_valid: torch.Tensor | None = None, pick_px: torch.Tensor | None = None,
-               first_block: int = 0) -> dict[str, torch.Tensor]:
+               first_block: int = 0, moves_made: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """The encoder's blocks from `first_block` on, then the heads (what `forward` returns). Splitting
         here lets a fine-tuning compute the frozen first blocks once (training.ours, `train_blocks`)."""
         for block in self.encoder.blocks[first_block:]:
@@ -179,10 +187,16 @@ class OursModel(nn.Module):
                   if self.config.active_words else None)
         if self.config.pick_sees_patches:
             candidates = candidates + self.pick_patch(patch_at(patch_tokens, node_uv, self.config))
+        # Added to the readers' queries, the count shifts every query alike, and so which words score high.
+        told = 0.0
+        if self.config.move_index:
+            if moves_made is None:
+                moves_made = torch.zeros(batch, dtype=torch.long, device=tokens.device)
+            told = self.move_embed(moves_made.long().clamp(0, MOVES_TOLD - 1))[:, None].to(tokens.dtype)
         if self.config.pick_reads_text:
-            candidates = self.pick_reader(candidates, text, text_padding, active)
+            candidates = self.pick_reader(candidates + told, text, text_padding, active)
         if self.config.place_reads_text:
-            patch_tokens = self.place_reader(patch_tokens, text, text_padding, active)
+            patch_tokens = self.place_reader(patch_tokens + told, text, text_padding, active)
         pick_logits, pick_offsets = self.pick_head(candidates)
         if self.config.place_given_pick:
             if pick_px is None:
@@ -253,11 +267,13 @@ class Runtime:
             batch["node_valid"] = torch.from_numpy(graph.valid)[None]
         return batch
 
-    def predict(self, observation, pick_offset: bool = True, vertex_height: bool = False) -> Prediction:
+    def predict(self, observation, pick_offset: bool = True, vertex_height: bool = False,
+                moves_made: int = 0) -> Prediction:
+        """`moves_made`: the moves already made under this instruction (read by a `move_index` network)."""
         torch.set_num_threads(self.threads)
         with torch.inference_mode():
             batch = self.inputs(observation)
-            out = self.model(**batch)
+            out = self.model(**batch, moves_made=torch.tensor([moves_made]))
             picks, places = self.model.choose(out, pick_offset)
             pick_px, place_px = picks[0], places[0]
             classifiers = self.model.classifiers(out["pooled"])
@@ -275,8 +291,9 @@ class Runtime:
                           float(torch.sigmoid(out["two_handed"][0])), float(torch.sigmoid(classifiers["completes"][0])),
                           float(torch.sigmoid(classifiers["success"][0])))
 
-    def act(self, observation, pick_offset: bool = True, vertex_height: bool = False) -> PolicyOutput:
-        p = self.predict(observation, pick_offset, vertex_height)
+    def act(self, observation, pick_offset: bool = True, vertex_height: bool = False,
+            moves_made: int = 0) -> PolicyOutput:
+        p = self.predict(observation, pick_offset, vertex_height, moves_made)
         hands = [PickPlace(p.pick[h], p.place[h]) for h in range(2)]
         action = TwoHanded(*hands) if p.two_handed > 0.5 else hands[0]
         return PolicyOutput(action, done=p.completes)
