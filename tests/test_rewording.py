@@ -82,7 +82,8 @@ def test_rewording_adds_no_word_or_sentence_of_the_unseen_instructions() -> None
 
 
 def test_paraphrases_reword_only_the_requested_share_of_augmented_views() -> None:
-    samples = [SimpleNamespace(family="corner", instruction_family="corner", subtask="top_left", instruction=text)
+    samples = [SimpleNamespace(family="corner", instruction_family="corner", subtask="top_left", instruction=text,
+                               single_move=False)
                for text in [i.text for i in instructions_for("corner", "top_left", "seen")][:20]]
     plain = paraphrases(samples, 8, seed=0)
     assert paraphrases(samples, 8, seed=0, reworded=0.0) == plain
