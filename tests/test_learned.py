@@ -481,19 +481,29 @@ def test_clause_labels_mark_the_words_of_the_step_due() -> None:
             assert (labels == 0.0).sum() >= 5 and (labels[1:] == 1.0).sum() >= 6, sentence
 
 
-def test_active_words_start_as_nothing_and_leave_out_the_words_they_mark() -> None:
+def _reading_pair(option: str, fresh: str) -> tuple[OursModel, OursModel]:
+    """A TINY model whose readers read (their outputs drawn non-zero, seed 0), and the same weights with
+    `option` switched on and its module `fresh` new, both in eval mode."""
     from dataclasses import replace
 
     from policies.learned.ours.modeling import build_model
-    from policies.shared.blocks import TextReader
 
     reading = replace(TINY, pick_reads_text=True, place_reads_text=True)
     torch.manual_seed(0)
     plain = OursModel(reading).eval()
     for reader in (plain.pick_reader, plain.place_reader):
         torch.nn.init.normal_(reader.out.weight, std=0.5)
-    weighing = build_model({"config": reading.to_dict(), "state_dict": plain.state_dict()},
-                           config=replace(reading, active_words=True), fresh=("active_words",)).eval()
+    changed = build_model({"config": reading.to_dict(), "state_dict": plain.state_dict()},
+                          config=replace(reading, **{option: True}), fresh=(fresh,)).eval()
+    return plain, changed
+
+
+def test_active_words_start_as_nothing_and_leave_out_the_words_they_mark() -> None:
+    from dataclasses import replace
+
+    from policies.shared.blocks import TextReader
+
+    plain, weighing = _reading_pair("active_words", "active_words")
     batch = {"image": torch.rand(1, 2, 224, 224), "text": torch.rand(1, 32, 384), "text_mask": torch.ones(1, 32, dtype=torch.bool)}
     batch["text_mask"][:, 12:] = False
     with torch.inference_mode():
@@ -521,16 +531,9 @@ def test_the_move_index_starts_as_nothing_and_the_policy_counts_its_moves_per_in
 
     from policies.base import PolicyOutput
     from policies.learned.ours.configuration import OursPolicy
-    from policies.learned.ours.modeling import build_model
     from tasks.primitive import PickPlace
 
-    reading = replace(TINY, pick_reads_text=True, place_reads_text=True)
-    torch.manual_seed(0)
-    plain = OursModel(reading).eval()
-    for reader in (plain.pick_reader, plain.place_reader):
-        torch.nn.init.normal_(reader.out.weight, std=0.5)
-    told = build_model({"config": reading.to_dict(), "state_dict": plain.state_dict()},
-                       config=replace(reading, move_index=True), fresh=("move_embed",)).eval()
+    plain, told = _reading_pair("move_index", "move_embed")
     batch = {"image": torch.rand(2, 2, 224, 224), "text": torch.rand(2, 32, 384), "text_mask": torch.ones(2, 32, dtype=torch.bool)}
     moves = torch.tensor([0, 1])
     with torch.inference_mode():
