@@ -169,6 +169,9 @@ def _parser() -> argparse.ArgumentParser:
     trainer.add_argument("--place-given-pick", action="store_true",
                          help="the place head also sees every patch's displacement from its hand's pick "
                               "(on in the shipped checkpoints, fine-tuned with it; docs/learned_policies.md)")
+    trainer.add_argument("--place-toward-target", action="store_true",
+                         help="the place is the oracle's kind of move: a learned fraction (gamma) of the way from "
+                              "the pick to a target chosen without regard to the pick (not with --place-given-pick)")
     trainer.add_argument("--pick-reads-text", action="store_true",
                          help="the pick candidates read the instruction's tokens (one cross-attention) before "
                               "they are scored (docs/learned_policies.md)")
@@ -489,7 +492,8 @@ def _train(args: argparse.Namespace, command: str) -> int:
                                 rotation=args.rotation, hand_order=args.hand_order,
                                 place_given_pick=args.place_given_pick, pick_reads_text=args.pick_reads_text,
                                 place_reads_text=args.place_reads_text, pick_sees_patches=args.pick_sees_patches,
-                                active_words=args.active_words, move_index=args.move_index, precision=args.precision,
+                                active_words=args.active_words, move_index=args.move_index,
+                                place_toward_target=args.place_toward_target, precision=args.precision,
                                 init=args.init, train_blocks=args.train_blocks, relabel=args.relabel,
                                 cross_family=args.cross_family, oracle_states=args.oracle_states,
                                 midway=args.midway, clauses=args.clauses,

@@ -422,6 +422,60 @@ def test_the_place_is_told_its_hand_s_pick() -> None:
     assert OursConfig.from_dict({k: v for k, v in TINY.to_dict().items() if k != "place_given_pick"}).place_given_pick is False
 
 
+def test_a_place_toward_a_target_is_gamma_of_the_way_from_the_pick_it_is_not_told() -> None:
+    from dataclasses import replace
+
+    from training.ours import action_loss
+
+    torch.manual_seed(0)
+    model = OursModel(replace(TINY, place_toward_target=True)).eval()
+    batch = {"image": torch.rand(1, 2, 224, 224), "text": torch.rand(1, 32, 384), "text_mask": torch.ones(1, 32, dtype=torch.bool)}
+    with torch.inference_mode():
+        out = model(**batch)
+        picks, places = model.choose(out)
+        targets = choose_points(out["place_logits"], out["place_offsets"], out["place_anchors"], out["place_valid"])
+        # Untrained, gamma starts at 1: the place is the target.
+        assert torch.allclose(out["place_gamma"], torch.ones(1, 2))
+        assert torch.allclose(places, targets)
+        # The target's scores do not depend on the pick: the paper's node argmax moves the place along.
+        node_picks, node_places = model.choose(out, pick_offset=False)
+        assert torch.allclose(node_places, targets)
+        out["place_gamma"] = torch.full((1, 2), 0.9)
+        _, short = model.choose(out)
+        assert torch.allclose(short, picks + 0.9 * (targets - picks))
+    # The loss teaches the target the oracle aimed at: the pick plus the way to the place over gamma.
+    model.train()
+    out = model(**batch)
+    pick, target = torch.tensor([[[20.0, 30.0], [0.0, 0.0]]]), torch.tensor([[[120.0, 110.0], [0.0, 0.0]]])
+    gamma = torch.tensor([[0.9, 1.0]])
+    place = pick + gamma[..., None] * (target - pick)
+    loss, _ = action_loss(out, pick, place, torch.tensor([1]), model.config, place_gamma=gamma)
+    loss.backward()
+    assert model.place_head.gamma[1].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="pass place_gamma"):
+        action_loss(out, pick, place, torch.tensor([1]), model.config)
+    with pytest.raises(ValueError, match="two kinds of place head"):
+        replace(TINY, place_toward_target=True, place_given_pick=True)
+    assert OursConfig.from_dict({k: v for k, v in TINY.to_dict().items() if k != "place_toward_target"}).place_toward_target is False
+
+
+def test_the_targets_recovered_from_the_oracle_s_gamma_are_its_target_keypoints(demos: Path) -> None:
+    from tasks.families import get_family
+    from training.samples import step_gammas
+
+    train, _ = split_samples([d for f in sorted(demos.glob("*.hdf5")) for d in read_demonstrations(f)], every=3)
+    demo = {d.instance: d for d in read_demonstrations(demos / "corner.hdf5")}
+    corner = [s for s in train if s.family == "corner"]
+    assert corner and all(step_gammas(s).tolist() == [0.9, 1.0] for s in corner)
+    for sample in corner:   # every corner goes 0.9 of the way to one point: the centre, whichever corner it is
+        target_px = sample.pick_px[0] + (sample.place_px[0] - sample.pick_px[0]) / 0.9
+        centre = demo[sample.instance].particles[sample.step][demo[sample.instance].keypoints["centre"]]
+        assert np.linalg.norm(target_px - sample.camera.world_to_pixel(centre[None].astype(np.float64))[0]) < 1.0
+    half = [s for s in train if s.family == "half"]
+    steps = get_family("half").subtasks[half[0].subtask].steps
+    assert step_gammas(half[0]).tolist() == [m.gamma for m in steps[half[0].subtask_step]] + [1.0] * (2 - len(steps[half[0].subtask_step]))
+
+
 @pytest.mark.parametrize("option, reader, reads, unread", [("pick_reads_text", "pick_reader", "pick_logits", "place_logits"),
                                                            ("place_reads_text", "place_reader", "place_logits", "pick_logits")])
 def test_a_text_reader_starts_as_nothing_and_reads_only_the_kept_words(option: str, reader: str, reads: str,
@@ -764,10 +818,13 @@ def test_a_fine_tuning_trains_only_the_last_blocks_and_the_heads(demos: Path, ch
     told = payload["state_dict"]["move_embed.weight"]
     assert payload["config"]["move_index"] is True and told[0].abs().sum() > 0 and not told[2].any()
     assert all(torch.equal(before[k], payload["state_dict"][k]) for k in before if k.startswith("encoder.blocks."))
-    # A fine-tuning of that fine-tuning records the whole chain.
+    # A fine-tuning of that fine-tuning records the whole chain; its place, toward a target, starts afresh.
     again = train_ours(str(demos), str(tmp_path / "again.pt"), use_graph=False, epochs=1, variants=1, batch_size=8,
-                       threads=1, holdout_every=3, init=str(heads), train_blocks=0, quiet=True)
+                       threads=1, holdout_every=3, init=str(heads), train_blocks=0, place_toward_target=True, quiet=True)
     assert again["init"]["sha256"] == file_sha256(heads) and again["init"]["init"]["sha256"] == file_sha256(checkpoint)
+    toward = read_checkpoint(tmp_path / "again.pt")
+    assert toward["config"]["place_toward_target"] is True and "place_head.logits.weight" not in toward["state_dict"]
+    assert toward["state_dict"]["place_head.gamma.1.weight"].abs().sum() > 0
 
 
 def test_a_fine_tuning_refuses_what_it_cannot_start_from(demos: Path, checkpoint: Path, tmp_path: Path, capsys) -> None:

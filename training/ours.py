@@ -30,12 +30,12 @@ from torch.nn import functional as F
 from policies.learned.ours.configuration import OursConfig, preset
 from policies.learned.ours.modeling import (OursModel, file_sha256, graph_arrays, image_channels, round_to_half,
                                             save_checkpoint)
-from policies.shared.blocks import landmark_offset_loss, point_loss
+from policies.shared.blocks import gamma_loss, landmark_offset_loss, point_loss
 from policies.shared.hardware import cpu_kind
 from policies.shared.observation import image_input, lift_pixel
 from training.demos import dataset_files, dataset_hash, read_demonstrations
 from training.loop import LoopConfig, plot_log, train, uses_bf16
-from training.samples import Sample, augmentations, first_clause, split_samples, view
+from training.samples import Sample, augmentations, first_clause, split_samples, step_gammas, view
 
 GRASP_THRESHOLD_M = 0.02    # tasks.primitive.PrimitiveConfig: the gripper takes the nearest vertex within this
 # A place conditioned on its pick learns from the oracle's pick, moved by this much (network pixels, per
@@ -157,7 +157,7 @@ def build_tensors(samples: list[Sample], config: OursConfig, variants: int, seed
     views = augmentations(samples, variants, seed, rotation)
     rows: dict[str, list] = {k: [] for k in ("image", "text_index", "pick_px", "place_px", "hands", "completes",
                                              "success", "node_uv", "node_valid", "graphs", "landmark_px",
-                                             "active_words", "moves_made")}
+                                             "active_words", "moves_made", "place_gamma")}
     scale = config.image_size / samples[0].camera.width
     for sample, texts, transforms in zip(samples, instructions, views):
         for transform, instruction in zip(transforms, texts):
@@ -173,6 +173,7 @@ def build_tensors(samples: list[Sample], config: OursConfig, variants: int, seed
             rows["landmark_px"].append(landmarks)
             rows["hands"].append(2 if sample.two_handed else 1)
             rows["moves_made"].append(sample.subtask_step)
+            rows["place_gamma"].append(step_gammas(sample))
             rows["completes"].append(sample.completes and not after)
             rows["success"].append(after and sample.completes)
             if config.active_words:
@@ -187,6 +188,7 @@ def build_tensors(samples: list[Sample], config: OursConfig, variants: int, seed
            "pick_px": torch.tensor(np.asarray(rows["pick_px"]), dtype=torch.float32),
            "place_px": torch.tensor(np.asarray(rows["place_px"]), dtype=torch.float32),
            "hands": torch.tensor(rows["hands"]), "moves_made": torch.tensor(rows["moves_made"], dtype=torch.long),
+           "place_gamma": torch.tensor(np.asarray(rows["place_gamma"]), dtype=torch.float32),
            "completes": torch.tensor(rows["completes"], dtype=torch.float32),
            "success": torch.tensor(rows["success"], dtype=torch.float32)}
     landmarks = torch.tensor(np.asarray(rows["landmark_px"]), dtype=torch.float32)
@@ -208,7 +210,8 @@ HAND_ORDERS = ("oracle", "either")
 
 def action_loss(out: dict[str, torch.Tensor], pick_px: torch.Tensor, place_px: torch.Tensor, hands: torch.Tensor,
                 config: OursConfig, hand_order: str = "oracle", landmarks: tuple[torch.Tensor, torch.Tensor] | None = None,
-                landmark_weight: float = 0.0, active_words: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+                landmark_weight: float = 0.0, active_words: torch.Tensor | None = None,
+                place_gamma: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
     """Pick and place losses plus the two-handed BCE; batch means. A two-handed step's hands are scored
     in the oracle's order (`hand_order="oracle"`: its sub-task's moves, named in the cloth's own frame,
     so the order turns with the cloth) or under the better of the two assignments ("either", the earlier
@@ -216,17 +219,26 @@ def action_loss(out: dict[str, torch.Tensor], pick_px: torch.Tensor, place_px: t
     to 160 degrees, the two heads learned a mixture and picked one corner of each edge. With
     `landmark_weight`, the pick offsets also learn to reach the nearest of `landmarks` (pixels, valid)
     from every candidate near one (policies.shared.blocks.landmark_offset_loss). `active_words` (B, T): the
-    clause labels (clause_labels) that ActiveWords' logits learn, by BCE over the known tokens."""
-    def per_hand(pick: torch.Tensor, place: torch.Tensor) -> torch.Tensor:
-        return (point_loss(out["pick_logits"].float(), out["pick_offsets"].float(), out["pick_anchors"],
-                           out["pick_valid"], pick, config.pick_sigma_px, 16.0)
-                + point_loss(out["place_logits"].float(), out["place_offsets"].float(), out["place_anchors"],
-                             out["place_valid"], place, config.place_sigma_px, 16.0))
+    clause labels (clause_labels) that ActiveWords' logits learn, by BCE over the known tokens. A place
+    toward a target (`place_toward_target`) learns the target the oracle's move aimed at, recovered from its
+    pick, place and `place_gamma` (B, 2; training.samples.step_gammas), and the gamma."""
+    def per_hand(pick: torch.Tensor, place: torch.Tensor, gamma: torch.Tensor | None) -> torch.Tensor:
+        loss = point_loss(out["pick_logits"].float(), out["pick_offsets"].float(), out["pick_anchors"],
+                          out["pick_valid"], pick, config.pick_sigma_px, 16.0)
+        if config.place_toward_target:
+            target = pick + (place - pick) / gamma[..., None]
+            return (loss + point_loss(out["place_logits"].float(), out["place_offsets"].float(), out["place_anchors"],
+                                      out["place_valid"], target, config.place_sigma_px, 16.0)
+                    + gamma_loss(out["place_gamma"].float(), gamma, pick, target, 16.0))
+        return loss + point_loss(out["place_logits"].float(), out["place_offsets"].float(), out["place_anchors"],
+                                 out["place_valid"], place, config.place_sigma_px, 16.0)
 
-    straight = per_hand(pick_px, place_px)                       # (B, 2)
+    if config.place_toward_target and place_gamma is None:
+        raise ValueError("a place toward a target learns from the oracle's gamma: pass place_gamma")
+    straight = per_hand(pick_px, place_px, place_gamma)           # (B, 2)
     two = hands == 2
     if hand_order == "either":
-        swapped = per_hand(pick_px.flip(1), place_px.flip(1))
+        swapped = per_hand(pick_px.flip(1), place_px.flip(1), None if place_gamma is None else place_gamma.flip(1))
         action = torch.where(two, torch.minimum(straight.sum(1), swapped.sum(1)), straight[:, 0])
     else:
         action = torch.where(two, straight.sum(1), straight[:, 0])
@@ -349,7 +361,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                threads: int = 2, demos: int | None = None, holdout_every: int = 10, paraphrase: bool = True,
                rotation: str = "pose-range", hand_order: str = "oracle", place_given_pick: bool = False,
                pick_reads_text: bool = False, place_reads_text: bool = False, pick_sees_patches: bool = False,
-               active_words: bool = False, move_index: bool = False,
+               active_words: bool = False, move_index: bool = False, place_toward_target: bool = False,
                precision: str = "auto", init: str | None = None, train_blocks: int | None = None,
                relabel: bool = False, cross_family: bool = False, oracle_states: bool = False, midway: bool = False,
                clauses: bool = False,
@@ -358,8 +370,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     """Trains one policy and writes its checkpoint to `out` (plus `out`.state, .log.jsonl, .png).
 
     `init`: start from this checkpoint's weights (the same configuration, but for the kind of place head,
-    the text readers, `pick_reads_text` and `place_reads_text`, `pick_sees_patches`, `active_words` and
-    `move_index`: SWITCHABLE_HEADS,
+    the text readers, `pick_reads_text` and `place_reads_text`, `pick_sees_patches`, `active_words`,
+    `move_index` and `place_toward_target`: SWITCHABLE_HEADS,
     whose modules then start afresh; its frozen edge GNN too) instead of a fresh network. `train_blocks`
     (with `init`): train only the last N encoder blocks (0: none) and the heads; the frozen part's output is
     computed once per training row, so an epoch costs the trained part only. `relabel`: train on
@@ -398,7 +410,8 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
     config = replace(preset(config_name, use_graph), text_encoder=text_encoder, text_width=encoder.width,
                      text_tokens=encoder.max_tokens, place_given_pick=place_given_pick,
                      pick_reads_text=pick_reads_text, place_reads_text=place_reads_text,
-                     pick_sees_patches=pick_sees_patches, active_words=active_words, move_index=move_index)
+                     pick_sees_patches=pick_sees_patches, active_words=active_words, move_index=move_index,
+                     place_toward_target=place_toward_target)
     files = dataset_files(data)
     demonstrations = [d for path in files for d in read_demonstrations(path, demos)]
     per_family = {f: sum(d.family == f for d in demonstrations) for f in dict.fromkeys(d.family for d in demonstrations)}
@@ -457,7 +470,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
             out = model(**train_tensors.inputs(batch), **given)
         return action_loss(out, rows["pick_px"][batch], rows["place_px"][batch], rows["hands"][batch], config, hand_order,
                            (rows["landmark_px"][batch], rows["landmark_valid"][batch]), landmark_offsets,
-                           rows["active_words"][batch] if config.active_words else None)
+                           rows["active_words"][batch] if config.active_words else None, rows["place_gamma"][batch])
 
     loop = LoopConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, bf16=uses_bf16(precision))
     log = train(model, len(train_tensors), loss_fn,
@@ -505,7 +518,7 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
 #: Options of a head that a fine-tuning may switch, each with the modules that then start afresh. A pick
 #: that sees patches is learned anew, reader and head too: kept, they would go on answering as they did
 #: (the data that trained them fit them already) and the new input would add nothing.
-SWITCHABLE_HEADS = {"place_given_pick": ("place_head",), "pick_reads_text": ("pick_reader",),
+SWITCHABLE_HEADS = {"place_given_pick": ("place_head",), "place_toward_target": ("place_head",), "pick_reads_text": ("pick_reader",),
                     "place_reads_text": ("place_reader",),
                     "pick_sees_patches": ("pick_patch", "pick_reader", "pick_head"), "active_words": ("active_words",),
                     "move_index": ("move_embed",)}

@@ -69,6 +69,17 @@ class Sample:
         return self.subtask_family or self.family
 
 
+def step_gammas(sample: Sample) -> np.ndarray:
+    """(2,) each hand's gamma in the oracle's move of this sample's step: the fraction of the way from the
+    pick to its target keypoint where it puts it down (tasks.families.Move); 1 for a hand that does not act."""
+    from tasks.families import get_family
+
+    moves = get_family(sample.instruction_family).subtasks[sample.subtask].steps[sample.subtask_step]
+    gammas = np.ones(2)
+    gammas[:len(moves)] = [move.gamma for move in moves]
+    return gammas
+
+
 # A keypoint is covered when every pixel around it sees cloth more than this above it: the flat cloth is
 # rendered 3-4 mm above its vertices, a layer folded over it another 6 mm or more.
 LANDMARK_COVER_M = 0.006

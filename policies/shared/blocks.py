@@ -12,6 +12,8 @@
 - :class:`RelativePointHead`: a PointHead whose candidates are also told where they lie relative to a
   given point of their hand (the place relative to its pick, as Transporter networks and CLIPort
   condition the place on the pick);
+- :class:`TowardTargetHead`: the place as the oracle's move, a fraction gamma of the way from the pick to a
+  target point that a PointHead chooses without regard to the pick;
 - :func:`fourier_features`: continuous pixel positions as features (for tokens that are not on a grid);
 - :func:`point_loss` and :func:`landmark_offset_loss`: what the heads learn from.
 """
@@ -176,6 +178,44 @@ class RelativePointHead(nn.Module):
              + self.hand[None, :, None, :])
         y = self.out(x)
         return y[..., 0], y[..., 1:] * self.offset_scale_px
+
+
+class TowardTargetHead(nn.Module):
+    """The place of hand h as a move toward a target: place = pick + gamma_h * (target_h - pick), the
+    oracle's own rule (tasks.families.Move). A :class:`PointHead` over the candidates chooses each hand's
+    target without regard to the pick, and a linear map of the pooled head tokens gives each hand's gamma
+    (starting at 1). Neither part is told the pick, so a fold learned for some picks carries to another
+    pick with the same target and fraction: the corner fold's unseen corner goes 0.9 of the way to the
+    centre as the three seen ones do, where a place scored by its displacement from the pick
+    (RelativePointHead) had only seen that corner go to the far corner."""
+
+    def __init__(self, dim: int, pooled_dim: int, hands: int = 2, offset_scale_px: float = 16.0):
+        super().__init__()
+        self.target = PointHead(dim, hands, offset_scale_px)
+        self.gamma = nn.Sequential(nn.LayerNorm(pooled_dim), nn.Linear(pooled_dim, hands))
+        nn.init.zeros_(self.gamma[1].weight)
+        nn.init.ones_(self.gamma[1].bias)
+
+    def forward(self, tokens: torch.Tensor, pooled: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """tokens (B, C, D), pooled (B, P) -> the targets' logits (B, hands, C) and offsets (B, hands, C, 2)
+        in pixels (as PointHead's), and gamma (B, hands)."""
+        logits, offsets = self.target(tokens)
+        return logits, offsets, self.gamma(pooled)
+
+
+def toward(picks_px: torch.Tensor, targets_px: torch.Tensor, gamma: torch.Tensor) -> torch.Tensor:
+    """(B, hands, 2): each hand's place, `gamma` (B, hands) of the way from its pick to its target."""
+    return picks_px + gamma[..., None].to(targets_px.dtype) * (targets_px - picks_px)
+
+
+def gamma_loss(gamma: torch.Tensor, gamma_target: torch.Tensor, picks_px: torch.Tensor, targets_px: torch.Tensor,
+               offset_scale_px: float) -> torch.Tensor:
+    """(B, hands): gamma's error as the place error it makes on the way from the pick to the target, in units
+    of `offset_scale_px` and weighted as point_loss weighs an offset's error (a 1 % error over 100 px costs
+    as a 1 px offset error)."""
+    distance = (targets_px - picks_px).norm(dim=-1) / offset_scale_px
+    error = (gamma - gamma_target) * distance
+    return 10.0 * F.smooth_l1_loss(error, torch.zeros_like(error), reduction="none", beta=0.05)
 
 
 def choose_points(logits: torch.Tensor, offsets: torch.Tensor, anchors_px: torch.Tensor,

@@ -75,8 +75,20 @@ class OursConfig:
     # to tell from the cloth alone which clause is due. At run time the policy counts its own moves since
     # the instruction last changed. Needs a reader. Off in a checkpoint without the key.
     move_index: bool = False
+    # The place is a move toward a target: place = pick + gamma * (target - pick), the oracle's own rule
+    # (tasks.families.Move), with the target chosen over patches without regard to the pick and gamma a
+    # number per hand read from the head tokens (blocks.TowardTargetHead; `bench train
+    # --place-toward-target`). A place scored by its displacement from the pick (place_given_pick) learns
+    # where each seen pick went: the corner fold's unseen corner, taken at its own vertex, was put down
+    # 0.96 of the way to the centre where the oracle's move goes 0.9. A target that does not depend on the
+    # pick (the centre) and a gamma that does not depend on it (0.9 for every corner) carry to a corner
+    # never folded. Exclusive with place_given_pick. Off in a checkpoint without the key.
+    place_toward_target: bool = False
 
     def __post_init__(self) -> None:
+        if self.place_toward_target and self.place_given_pick:
+            raise ValueError("place_toward_target (bench train --place-toward-target) and place_given_pick "
+                             "(--place-given-pick) are two kinds of place head: choose one")
         if self.pick_sees_patches and not self.use_graph:
             raise ValueError("pick_sees_patches (bench train --pick-sees-patches) gives graph nodes their patch: "
                              "it is for ours; ours-nograph's pick candidates are the patches already")

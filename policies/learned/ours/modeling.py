@@ -13,7 +13,8 @@ then read the text tokens, `TextReader`) and the place over patches
 by whether it describes the move due now, `ActiveWords`; with `move_index` both readers' queries add an
 embedding of how many moves the instruction has had), each with a regressed offset (with
 `place_given_pick`, the place sees every patch's displacement from its hand's pick: the pick the network
-chose, or in training the oracle's);
+chose, or in training the oracle's; with `place_toward_target`, the patches choose a target instead and
+the place is a learned fraction of the way from the pick to it, `TowardTargetHead`);
 small MLPs over the head tokens say whether both hands act (`two_handed`), whether this action
 completes the instruction (`completes`) and, the paper's success classifier, whether the observed cloth
 shows the instruction done (`success`).
@@ -33,8 +34,8 @@ from torch.nn import functional as F
 
 from policies.base import PolicyLoadError, PolicyOutput
 from policies.learned.ours.configuration import CHECKPOINT_FORMAT, OursConfig
-from policies.shared.blocks import (ActiveWords, Encoder, PointHead, RelativePointHead, TextReader, choose_points,
-                                    fourier_features)
+from policies.shared.blocks import (ActiveWords, Encoder, PointHead, RelativePointHead, TextReader, TowardTargetHead,
+                                    choose_points, fourier_features, toward)
 from policies.shared.graph import visible_graph
 from policies.shared.observation import CLOTH_SURFACE_ABOVE_VERTEX_M, image_input, lift_pixel
 from tasks.camera import CameraInfo
@@ -111,8 +112,13 @@ class OursModel(nn.Module):
             # At zero, a network fine-tuned with it starts as it was.
             self.move_embed = nn.Embedding(MOVES_TOLD, dim)
             nn.init.zeros_(self.move_embed.weight)
-        self.place_head = RelativePointHead(dim, config.image_size) if config.place_given_pick else PointHead(dim)
         heads = 3 if config.use_graph else 2
+        if config.place_given_pick:
+            self.place_head = RelativePointHead(dim, config.image_size)
+        elif config.place_toward_target:
+            self.place_head = TowardTargetHead(dim, heads * dim)
+        else:
+            self.place_head = PointHead(dim)
         self.two_handed = nn.Sequential(nn.LayerNorm(heads * dim), nn.Linear(heads * dim, 1))
         # The paper's success classifier (Linear, Tanh, Linear over the head tokens), and its twin for
         # "this action completes the instruction"; both trained after the rest, which is then frozen.
@@ -185,6 +191,7 @@ class OursModel(nn.Module):
         # The scene the words are read against: the image's and the graph's tokens, head tokens included.
         active = (self.active_words(text, tokens[:, text_end:], padding[:, text_end:])
                   if self.config.active_words else None)
+        extra = {} if active is None else {"active_words": active}
         if self.config.pick_sees_patches:
             candidates = candidates + self.pick_patch(patch_at(patch_tokens, node_uv, self.config))
         # Added to the readers' queries, the count shifts every query alike, and so which words score high.
@@ -202,13 +209,17 @@ class OursModel(nn.Module):
             if pick_px is None:
                 pick_px = choose_points(pick_logits.float(), pick_offsets.float(), pick_anchors, pick_valid).detach()
             place_logits, place_offsets = self.place_head(patch_tokens, anchors, pick_px)
+        elif self.config.place_toward_target:
+            # Here the place scores choose the target; `choose` makes the place the move toward it.
+            place_logits, place_offsets, gamma = self.place_head(patch_tokens, pooled)
+            extra["place_gamma"] = gamma
         else:
             place_logits, place_offsets = self.place_head(patch_tokens)
         return {"pick_logits": pick_logits, "pick_offsets": pick_offsets, "pick_anchors": pick_anchors,
                 "pick_valid": pick_valid, "place_logits": place_logits, "place_offsets": place_offsets,
                 "place_anchors": anchors, "place_valid": patch_valid, "pooled": pooled, "patch_tokens": patch_tokens,
                 "two_handed": self.two_handed(pooled).squeeze(-1),
-                **({} if active is None else {"active_words": active})}
+                **extra}
 
     def choose(self, out: dict[str, torch.Tensor], pick_offset: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """Each hand's pick and place pixels (B, hands, 2) from `forward`'s output; without `pick_offset` the
@@ -219,7 +230,10 @@ class OursModel(nn.Module):
         place_logits, place_offsets = out["place_logits"], out["place_offsets"]
         if not pick_offset and self.config.place_given_pick:
             place_logits, place_offsets = self.place_head(out["patch_tokens"], out["place_anchors"], picks)
-        return picks, choose_points(place_logits, place_offsets, out["place_anchors"], out["place_valid"])
+        places = choose_points(place_logits, place_offsets, out["place_anchors"], out["place_valid"])
+        if self.config.place_toward_target:
+            places = toward(picks, places, out["place_gamma"])
+        return picks, places
 
     def classifiers(self, pooled: torch.Tensor) -> dict[str, torch.Tensor]:
         return {"success": self.success(pooled).squeeze(-1), "completes": self.completes(pooled).squeeze(-1)}
