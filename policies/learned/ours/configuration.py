@@ -82,7 +82,9 @@ class OursConfig:
     # where each seen pick went: the corner fold's unseen corner, taken at its own vertex, was put down
     # 0.96 of the way to the centre where the oracle's move goes 0.9. A target that does not depend on the
     # pick (the centre) and a gamma that does not depend on it (0.9 for every corner) carry to a corner
-    # never folded. Exclusive with place_given_pick. Off in a checkpoint without the key.
+    # never folded: measured, that task 58 %, but the places elsewhere less precise and the triangle's
+    # second diagonal lost, so off in the shipped checkpoints (docs/learned_policies.md, "A place toward a
+    # target"). Exclusive with place_given_pick. Off in a checkpoint without the key.
     place_toward_target: bool = False
 
     def __post_init__(self) -> None:
