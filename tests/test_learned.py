@@ -396,12 +396,17 @@ def test_a_two_handed_loss_keeps_the_oracle_s_hand_order_unless_told_either() ->
     assert straight <= torch.minimum(ordered, reordered) + 1e-6
 
 
+def _random_batch() -> dict[str, torch.Tensor]:
+    """One observation of random numbers in the shapes TINY reads (an image, 32 text tokens, all kept)."""
+    return {"image": torch.rand(1, 2, 224, 224), "text": torch.rand(1, 32, 384), "text_mask": torch.ones(1, 32, dtype=torch.bool)}
+
+
 def test_the_place_is_told_its_hand_s_pick() -> None:
     from dataclasses import replace
 
     torch.manual_seed(0)
     model = OursModel(replace(TINY, place_given_pick=True)).eval()
-    batch = {"image": torch.rand(1, 2, 224, 224), "text": torch.rand(1, 32, 384), "text_mask": torch.ones(1, 32, dtype=torch.bool)}
+    batch = _random_batch()
     with torch.inference_mode():
         own = model(**batch)
         chosen = choose_points(own["pick_logits"], own["pick_offsets"], own["pick_anchors"], own["pick_valid"])
@@ -429,7 +434,7 @@ def test_a_place_toward_a_target_is_gamma_of_the_way_from_the_pick_it_is_not_tol
 
     torch.manual_seed(0)
     model = OursModel(replace(TINY, place_toward_target=True)).eval()
-    batch = {"image": torch.rand(1, 2, 224, 224), "text": torch.rand(1, 32, 384), "text_mask": torch.ones(1, 32, dtype=torch.bool)}
+    batch = _random_batch()
     with torch.inference_mode():
         out = model(**batch)
         picks, places = model.choose(out)
@@ -489,7 +494,7 @@ def test_a_text_reader_starts_as_nothing_and_reads_only_the_kept_words(option: s
     reading = replace(TINY, **{option: True})
     added = build_model({"config": TINY.to_dict(), "state_dict": plain.state_dict()}, config=reading,
                         fresh=(reader,)).eval()
-    batch = {"image": torch.rand(1, 2, 224, 224), "text": torch.rand(1, 32, 384), "text_mask": torch.ones(1, 32, dtype=torch.bool)}
+    batch = _random_batch()
     batch["text_mask"][:, 12:] = False
     with torch.inference_mode():
         # A reader added to a trained network leaves its outputs as they were (its projection starts at zero).
@@ -558,7 +563,7 @@ def test_active_words_start_as_nothing_and_leave_out_the_words_they_mark() -> No
     from policies.shared.blocks import TextReader
 
     plain, weighing = _reading_pair("active_words", "active_words")
-    batch = {"image": torch.rand(1, 2, 224, 224), "text": torch.rand(1, 32, 384), "text_mask": torch.ones(1, 32, dtype=torch.bool)}
+    batch = _random_batch()
     batch["text_mask"][:, 12:] = False
     with torch.inference_mode():
         before, after = plain(**batch), weighing(**batch)
