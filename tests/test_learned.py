@@ -427,7 +427,7 @@ def test_the_place_is_told_its_hand_s_pick() -> None:
     assert OursConfig.from_dict({k: v for k, v in TINY.to_dict().items() if k != "place_given_pick"}).place_given_pick is False
 
 
-def test_a_place_toward_a_target_is_gamma_of_the_way_from_the_pick_it_is_not_told() -> None:
+def test_a_place_toward_a_target_is_gamma_of_the_way_from_the_pick_whose_position_it_is_not_told() -> None:
     from dataclasses import replace
 
     from training.ours import action_loss
@@ -442,9 +442,15 @@ def test_a_place_toward_a_target_is_gamma_of_the_way_from_the_pick_it_is_not_tol
         # Untrained, gamma starts at 1: the place is the target.
         assert torch.allclose(out["place_gamma"], torch.ones(1, 2))
         assert torch.allclose(places, targets)
-        # The target's scores do not depend on the pick: the paper's node argmax moves the place along.
+        # The target knows what was picked, not where: the paper's argmax pick (no offset) moves the place
+        # along, and being told a point nearest the same candidate changes nothing.
         node_picks, node_places = model.choose(out, pick_offset=False)
         assert torch.allclose(node_places, targets)
+        assert torch.equal(model(**batch, pick_px=node_picks + 0.5)["place_logits"], out["place_logits"])
+        # Told another candidate for hand 0, hand 0's target scores change and hand 1's do not.
+        other = model(**batch, pick_px=node_picks + torch.tensor([[[48.0, 0.0], [0.0, 0.0]]]))
+        assert not torch.allclose(other["place_logits"][:, 0], out["place_logits"][:, 0])
+        assert torch.equal(other["place_logits"][:, 1], out["place_logits"][:, 1])
         out["place_gamma"] = torch.full((1, 2), 0.9)
         _, short = model.choose(out)
         assert torch.allclose(short, picks + 0.9 * (targets - picks))

@@ -456,12 +456,13 @@ def train_ours(data: str, out: str, use_graph: bool = True, config_name: str = "
                 **({"clauses": True} if clauses else {}), **({"particles": True} if particles else {}),
                 **({"landmark_offsets": landmark_offsets} if landmark_offsets else {})}
 
-    if config.place_given_pick:
+    told_pick = config.place_given_pick or config.place_toward_target
+    if told_pick:
         jitter = torch.randn(len(train_tensors), 2, 2, generator=torch.Generator().manual_seed(seed + 13)) * PICK_JITTER_PX
 
     def loss_fn(batch: torch.Tensor):
         rows = train_tensors.rows
-        given = {"pick_px": rows["pick_px"][batch] + jitter[batch]} if config.place_given_pick else {}
+        given = {"pick_px": rows["pick_px"][batch] + jitter[batch]} if told_pick else {}
         if frozen_blocks:
             graph = {"node_uv": rows["node_uv"][batch], "node_valid": rows["node_valid"][batch]} if config.use_graph else {}
             out = model.decode(rows["prefix"][batch], rows["padding"][batch], **graph, **given, first_block=frozen_blocks,

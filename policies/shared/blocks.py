@@ -13,7 +13,7 @@
   given point of their hand (the place relative to its pick, as Transporter networks and CLIPort
   condition the place on the pick);
 - :class:`TowardTargetHead`: the place as the oracle's move, a fraction gamma of the way from the pick to a
-  target point that a PointHead chooses without regard to the pick;
+  target point chosen knowing what was picked but not where;
 - :func:`fourier_features`: continuous pixel positions as features (for tokens that are not on a grid);
 - :func:`point_loss` and :func:`landmark_offset_loss`: what the heads learn from.
 """
@@ -182,25 +182,31 @@ class RelativePointHead(nn.Module):
 
 class TowardTargetHead(nn.Module):
     """The place of hand h as a move toward a target: place = pick + gamma_h * (target_h - pick), the
-    oracle's own rule (tasks.families.Move). A :class:`PointHead` over the candidates chooses each hand's
-    target without regard to the pick, and a linear map of the pooled head tokens gives each hand's gamma
-    (starting at 1). Neither part is told the pick, so a fold learned for some picks carries to another
-    pick with the same target and fraction: the corner fold's unseen corner goes 0.9 of the way to the
-    centre as the three seen ones do, where a place scored by its displacement from the pick
-    (RelativePointHead) had only seen that corner go to the far corner."""
+    oracle's own rule (tasks.families.Move). Each candidate is scored as hand h's target knowing the token
+    of the candidate hand h picked (what was picked, not where: "the far corner of the corner picked" is
+    then one step), never the pick's position, and a linear map of the pooled head tokens gives each
+    hand's gamma (starting at 1). So a fold learned for some picks carries to another pick with the same
+    target and fraction: the corner fold's unseen corner goes 0.9 of the way to the centre as the three
+    seen ones do, where a place scored by its displacement from the pick (RelativePointHead) had only
+    seen that corner go to the far corner."""
 
     def __init__(self, dim: int, pooled_dim: int, hands: int = 2, offset_scale_px: float = 16.0):
         super().__init__()
-        self.target = PointHead(dim, hands, offset_scale_px)
+        self.hands, self.offset_scale_px = hands, offset_scale_px
+        self.norm, self.picked_norm = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.token, self.picked = nn.Linear(dim, dim), nn.Linear(dim, dim)
+        self.out = nn.Sequential(nn.GELU(), nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, 3))
         self.gamma = nn.Sequential(nn.LayerNorm(pooled_dim), nn.Linear(pooled_dim, hands))
         nn.init.zeros_(self.gamma[1].weight)
         nn.init.ones_(self.gamma[1].bias)
 
-    def forward(self, tokens: torch.Tensor, pooled: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """tokens (B, C, D), pooled (B, P) -> the targets' logits (B, hands, C) and offsets (B, hands, C, 2)
-        in pixels (as PointHead's), and gamma (B, hands)."""
-        logits, offsets = self.target(tokens)
-        return logits, offsets, self.gamma(pooled)
+    def forward(self, tokens: torch.Tensor, pooled: torch.Tensor,
+                picked: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """tokens (B, C, D), pooled (B, P), picked (B, hands, D) the token of each hand's picked candidate ->
+        the targets' logits (B, hands, C) and offsets (B, hands, C, 2) in pixels, and gamma (B, hands)."""
+        x = self.token(self.norm(tokens))[:, None] + self.picked(self.picked_norm(picked))[:, :, None]
+        y = self.out(x)
+        return y[..., 0], y[..., 1:] * self.offset_scale_px, self.gamma(pooled)
 
 
 def toward(picks_px: torch.Tensor, targets_px: torch.Tensor, gamma: torch.Tensor) -> torch.Tensor:

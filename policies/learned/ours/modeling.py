@@ -14,7 +14,8 @@ by whether it describes the move due now, `ActiveWords`; with `move_index` both 
 embedding of how many moves the instruction has had), each with a regressed offset (with
 `place_given_pick`, the place sees every patch's displacement from its hand's pick: the pick the network
 chose, or in training the oracle's; with `place_toward_target`, the patches choose a target instead and
-the place is a learned fraction of the way from the pick to it, `TowardTargetHead`);
+the place is a learned fraction of the way from the pick to it, `TowardTargetHead`, told the
+picked candidate's token);
 small MLPs over the head tokens say whether both hands act (`two_handed`), whether this action
 completes the instruction (`completes`) and, the paper's success classifier, whether the observed cloth
 shows the instruction done (`success`).
@@ -210,8 +211,16 @@ class OursModel(nn.Module):
                 pick_px = choose_points(pick_logits.float(), pick_offsets.float(), pick_anchors, pick_valid).detach()
             place_logits, place_offsets = self.place_head(patch_tokens, anchors, pick_px)
         elif self.config.place_toward_target:
-            # Here the place scores choose the target; `choose` makes the place the move toward it.
-            place_logits, place_offsets, gamma = self.place_head(patch_tokens, pooled)
+            # Here the place scores choose the target; `choose` makes the place the move toward it. The
+            # target is told the token of each hand's pick: the network's choice, in training the
+            # candidate nearest the oracle's pick.
+            if pick_px is None:
+                picked = pick_logits.float().masked_fill(~pick_valid[:, None, :], float("-inf")).argmax(-1)
+            else:
+                distance = (pick_anchors[:, None].float() - pick_px[:, :, None].float()).norm(dim=-1)
+                picked = distance.masked_fill(~pick_valid[:, None, :], float("inf")).argmin(-1)
+            picked_tokens = torch.gather(candidates, 1, picked[..., None].expand(-1, -1, candidates.shape[-1]))
+            place_logits, place_offsets, gamma = self.place_head(patch_tokens, pooled, picked_tokens)
             extra["place_gamma"] = gamma
         else:
             place_logits, place_offsets = self.place_head(patch_tokens)
