@@ -171,7 +171,7 @@ def _parser() -> argparse.ArgumentParser:
                               "(on in the shipped checkpoints, fine-tuned with it; docs/learned_policies.md)")
     trainer.add_argument("--place-toward-target", action="store_true",
                          help="the place is the oracle's kind of move: a learned fraction (gamma) of the way from "
-                              "the pick to a target chosen without regard to the pick (not with --place-given-pick)")
+                              "the pick to a target chosen knowing which candidate was picked, not where (not with --place-given-pick)")
     trainer.add_argument("--pick-reads-text", action="store_true",
                          help="the pick candidates read the instruction's tokens (one cross-attention) before "
                               "they are scored (docs/learned_policies.md)")

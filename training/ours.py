@@ -225,13 +225,13 @@ def action_loss(out: dict[str, torch.Tensor], pick_px: torch.Tensor, place_px: t
     def per_hand(pick: torch.Tensor, place: torch.Tensor, gamma: torch.Tensor | None) -> torch.Tensor:
         loss = point_loss(out["pick_logits"].float(), out["pick_offsets"].float(), out["pick_anchors"],
                           out["pick_valid"], pick, config.pick_sigma_px, 16.0)
+        # A place toward a target scores the target its move aimed at, and learns the gamma beside it.
+        aim = pick + (place - pick) / gamma[..., None] if config.place_toward_target else place
+        loss = loss + point_loss(out["place_logits"].float(), out["place_offsets"].float(), out["place_anchors"],
+                                 out["place_valid"], aim, config.place_sigma_px, 16.0)
         if config.place_toward_target:
-            target = pick + (place - pick) / gamma[..., None]
-            return (loss + point_loss(out["place_logits"].float(), out["place_offsets"].float(), out["place_anchors"],
-                                      out["place_valid"], target, config.place_sigma_px, 16.0)
-                    + gamma_loss(out["place_gamma"].float(), gamma, pick, target, 16.0))
-        return loss + point_loss(out["place_logits"].float(), out["place_offsets"].float(), out["place_anchors"],
-                                 out["place_valid"], place, config.place_sigma_px, 16.0)
+            loss = loss + gamma_loss(out["place_gamma"].float(), gamma, pick, aim, 16.0)
+        return loss
 
     if config.place_toward_target and place_gamma is None:
         raise ValueError("a place toward a target learns from the oracle's gamma: pass place_gamma")

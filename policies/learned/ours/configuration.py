@@ -76,8 +76,8 @@ class OursConfig:
     # the instruction last changed. Needs a reader. Off in a checkpoint without the key.
     move_index: bool = False
     # The place is a move toward a target: place = pick + gamma * (target - pick), the oracle's own rule
-    # (tasks.families.Move), with the target chosen over patches without regard to the pick and gamma a
-    # number per hand read from the head tokens (blocks.TowardTargetHead; `bench train
+    # (tasks.families.Move), with the target chosen over patches knowing which candidate was picked but
+    # not where, and gamma a number per hand read from the head tokens (blocks.TowardTargetHead; `bench train
     # --place-toward-target`). A place scored by its displacement from the pick (place_given_pick) learns
     # where each seen pick went: the corner fold's unseen corner, taken at its own vertex, was put down
     # 0.96 of the way to the centre where the oracle's move goes 0.9. A target that does not depend on the
